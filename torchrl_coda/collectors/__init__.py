@@ -1,0 +1,1 @@
+"""CODACollector: a TorchRL collector of synthetic, policy-guided transitions."""

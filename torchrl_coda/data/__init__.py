@@ -1,0 +1,1 @@
+"""Trajectory data: TorchRL transitions <-> diffusion channels, normalisation, datasets."""

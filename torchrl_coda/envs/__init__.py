@@ -1,0 +1,1 @@
+"""Environments: polynomial games and MaMuJoCo, as TorchRL envs."""

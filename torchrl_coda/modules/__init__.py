@@ -1,0 +1,1 @@
+"""Actors and critics used by the learners."""

@@ -1,0 +1,1 @@
+"""Offline multi-agent losses (BRUD MADDPG over TorchRL DDPGLoss)."""

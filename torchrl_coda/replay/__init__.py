@@ -1,0 +1,1 @@
+"""Replay-buffer transform that mixes policy-tilted synthetic transitions into batches."""
