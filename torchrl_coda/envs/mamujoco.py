@@ -1,0 +1,229 @@
+"""MaMuJoCo (Gymnasium-Robotics ``mamujoco_v1``) as a TorchRL environment (DESIGN §7).
+
+``make_mamujoco_env`` builds::
+
+    mamujoco_v1.parallel_env(scenario, agent_conf, ...)
+      -> ConsistentInfoWrapper      (same info keys at reset and step)
+      -> EpisodeSeedWrapper         (optional: seed every reset from a counter, for resumable runs)
+      -> PettingZooWrapper(return_state=True, group_map={"agent": [...]})
+      -> TransformedEnv(DoubleToFloat, RewardSum)
+
+Key layout (``torchrl_coda.data.keys``)::
+
+    state                      [S]       float32 (global state, ``env.state()``)
+    ("agent", "observation")   [N, O]    float32
+    ("agent", "action")        [N, A]    in [-1, 1]
+    ("agent", "info", k)       [N]       numeric info entries (reward components, positions, ...)
+    ("agent", "episode_reward") [N, 1]   running episode return (``RewardSum``)
+    ("next", "agent", "reward") [N, 1]   team reward, identical for all agents
+    ("next", "done" | "terminated" | "truncated") [1] and the per-agent copies [N, 1]
+
+The time limit (``max_steps``, Gymnasium's ``max_episode_steps``, 1000 by default) ends an episode with
+``truncated=True, terminated=False``; ``terminated`` is only set by the task itself (e.g. an unhealthy Ant).
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from pettingzoo.utils import BaseParallelWrapper
+from torchrl.envs import DoubleToFloat, PettingZooWrapper, RewardSum, TransformedEnv
+
+from torchrl_coda.data.keys import GROUP
+
+__all__ = [
+    "MaMuJoCoConfig",
+    "ConsistentInfoWrapper",
+    "EpisodeSeedWrapper",
+    "make_mamujoco_env",
+    "SCENARIOS",
+]
+
+#: Named scenarios of the paper: name -> (scenario, agent_conf).
+SCENARIOS: dict[str, tuple[str, str]] = {
+    "2halfcheetah": ("HalfCheetah", "2x3"),
+    "4ant": ("Ant", "4x2"),
+}
+
+
+@dataclass
+class MaMuJoCoConfig:
+    """Settings of a MaMuJoCo environment.
+
+    Args:
+        scenario: Gymnasium MuJoCo task name, e.g. ``"HalfCheetah"`` or ``"Ant"``.
+        agent_conf: agent partition, e.g. ``"2x3"`` (2HalfCheetah) or ``"4x2"`` (4Ant).
+        agent_obsk: observation depth k of each agent (MaMuJoCo default 1).
+        max_steps: time limit in env steps (``None``: the task default, 1000). Ends with ``truncated``.
+        seed: seed of the first reset (``None``: unseeded).
+        device: TorchRL device of the output tensordicts.
+        episode_seeds: if ``True``, every reset without an explicit seed uses ``seed + k`` for the
+            k-th reset, so a run can be resumed at an episode boundary (see ``EpisodeSeedWrapper``).
+        env_kwargs: further keyword arguments for ``mamujoco_v1.parallel_env``.
+    """
+
+    scenario: str = "HalfCheetah"
+    agent_conf: str = "2x3"
+    agent_obsk: int = 1
+    max_steps: int | None = None
+    seed: int | None = None
+    device: str = "cpu"
+    episode_seeds: bool = False
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+
+
+def _is_numeric_scalar(value: Any) -> bool:
+    arr = np.asarray(value)
+    return arr.shape == () and (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_)
+
+
+class ConsistentInfoWrapper(BaseParallelWrapper):
+    """Gives every agent the same numeric info keys at reset and at step.
+
+    MaMuJoCo returns fewer info entries at reset (e.g. ``x_position``) than at step (``x_velocity``,
+    ``reward_forward``, ``reward_ctrl``, ...), which makes TorchRL's ``PettingZooWrapper`` build its info
+    spec from the reset keys and then fail on the step keys. This wrapper fixes the key set to the union of
+    the numeric scalar entries seen at a reset and the following step (probed once, on the first reset,
+    with a zero action, after which the env is reset again with the same seed so the probe leaves no
+    trace); missing entries are filled with ``0.0`` and non-numeric ones are dropped.
+
+    Args:
+        env: a PettingZoo ``ParallelEnv``.
+        info_keys: the key set to use; ``None`` probes it as described above.
+    """
+
+    def __init__(self, env, info_keys: Sequence[str] | None = None):
+        super().__init__(env)
+        self.info_keys: tuple[str, ...] | None = tuple(info_keys) if info_keys is not None else None
+
+    def _probe_keys(self, seed, options) -> None:
+        _, infos = self.env.reset(seed=seed, options=options)
+        keys = {k for info in infos.values() for k, v in info.items() if _is_numeric_scalar(v)}
+        zero = {a: np.zeros(self.env.action_space(a).shape, self.env.action_space(a).dtype)
+                for a in self.env.agents}
+        _, _, _, _, infos = self.env.step(zero)
+        keys |= {k for info in infos.values() for k, v in info.items() if _is_numeric_scalar(v)}
+        self.info_keys = tuple(sorted(keys))
+
+    def _fix(self, infos: dict[str, dict]) -> dict[str, dict]:
+        return {
+            agent: {k: float(infos.get(agent, {}).get(k, 0.0)) for k in self.info_keys}
+            for agent in self.possible_agents
+            if agent in infos or agent in self.env.agents
+        }
+
+    def reset(self, seed=None, options=None):
+        if self.info_keys is None:
+            self._probe_keys(seed, options)
+        obs, infos = self.env.reset(seed=seed, options=options)
+        return obs, self._fix(infos)
+
+    def step(self, actions):
+        obs, rew, term, trunc, infos = self.env.step(actions)
+        return obs, rew, term, trunc, self._fix(infos)
+
+    def state(self):
+        return self.env.state()
+
+
+class EpisodeSeedWrapper(BaseParallelWrapper):
+    """Seeds every reset from a counter: the k-th reset without a seed uses ``base_seed + k``.
+
+    An explicit ``reset(seed=s)`` sets ``base_seed = s`` and the counter to 0 (that reset uses ``s``).
+    With the counter saved in a checkpoint (``episode``), a run can be resumed at an episode boundary and
+    reproduce the uninterrupted run exactly. Unseeded (``base_seed is None``) it is a no-op.
+
+    Args:
+        env: a PettingZoo ``ParallelEnv``.
+        base_seed: the seed of reset 0.
+    """
+
+    def __init__(self, env, base_seed: int | None = None):
+        super().__init__(env)
+        self.base_seed = base_seed
+        self.episode = 0
+
+    def reset(self, seed=None, options=None):
+        if seed is not None:
+            self.base_seed, self.episode = int(seed), 0
+        use = None if self.base_seed is None else self.base_seed + self.episode
+        self.episode += 1
+        return self.env.reset(seed=use, options=options)
+
+    def step(self, actions):
+        return self.env.step(actions)
+
+    def state(self):
+        return self.env.state()
+
+
+def _make_parallel_env(config: MaMuJoCoConfig):
+    from gymnasium_robotics import mamujoco_v1  # optional dependency (extra "mamujoco")
+
+    kwargs = dict(config.env_kwargs)
+    if config.max_steps is not None:
+        kwargs["max_episode_steps"] = int(config.max_steps)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        env = mamujoco_v1.parallel_env(
+            config.scenario, config.agent_conf, agent_obsk=config.agent_obsk, **kwargs
+        )
+    env = ConsistentInfoWrapper(env)
+    if config.episode_seeds:
+        env = EpisodeSeedWrapper(env, base_seed=config.seed)
+    return env
+
+
+def make_mamujoco_env(
+    scenario: str = "HalfCheetah",
+    agent_conf: str = "2x3",
+    *,
+    agent_obsk: int = 1,
+    seed: int | None = None,
+    device: str = "cpu",
+    max_steps: int | None = None,
+    episode_seeds: bool = False,
+    config: MaMuJoCoConfig | None = None,
+    **kwargs,
+) -> TransformedEnv:
+    """Builds a MaMuJoCo TorchRL env with float32 observations/state and an episode-return counter.
+
+    Args:
+        scenario: MuJoCo task, e.g. ``"HalfCheetah"`` (2HalfCheetah with ``"2x3"``) or ``"Ant"``
+            (4Ant with ``"4x2"``).
+        agent_conf: MaMuJoCo agent partition.
+        agent_obsk: observation depth per agent.
+        seed: if given, the env is seeded with it (``env.set_seed``, i.e. ``reset(seed=seed)``).
+        device: TorchRL device.
+        max_steps: time limit (``None``: the task default, 1000 steps); it sets ``truncated``, never
+            ``terminated``.
+        episode_seeds: seed every later reset with ``seed + k`` (see ``EpisodeSeedWrapper``).
+        config: a full ``MaMuJoCoConfig``; overrides all the arguments above when given.
+        **kwargs: forwarded to ``mamujoco_v1.parallel_env``.
+
+    Returns:
+        A ``TransformedEnv`` (``PettingZooWrapper`` + ``DoubleToFloat`` + ``RewardSum``), batch size ``[]``,
+        one agent group ``"agent"``; see the module docstring for the keys and shapes.
+    """
+    if config is None:
+        config = MaMuJoCoConfig(
+            scenario=scenario, agent_conf=agent_conf, agent_obsk=agent_obsk, max_steps=max_steps,
+            seed=seed, device=device, episode_seeds=episode_seeds, env_kwargs=kwargs,
+        )
+    penv = _make_parallel_env(config)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=".*PettingZoo in TorchRL is tested.*")
+        base = PettingZooWrapper(
+            penv,
+            return_state=True,
+            group_map={GROUP: list(penv.possible_agents)},
+            device=config.device,
+            seed=config.seed,
+        )
+    env = TransformedEnv(base, DoubleToFloat())
+    env.append_transform(RewardSum(in_keys=[(GROUP, "reward")], out_keys=[(GROUP, "episode_reward")]))
+    return env
