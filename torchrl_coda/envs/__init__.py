@@ -1,1 +1,17 @@
 """Environments: polynomial games and MaMuJoCo, as TorchRL envs."""
+
+from torchrl_coda.envs.polynomial import (  # noqa: E402
+    PolynomialGame,
+    PolynomialGameConfig,
+    PolynomialGameEnv,
+    make_game,
+    make_polynomial_env,
+    multiplication_reward,
+    twin_peaks_reward,
+)
+from torchrl_coda.envs.polynomial_theory import (  # noqa: E402
+    brud_field_multiplication,
+    brud_fixed_point_twin_peaks,
+    brud_gradient,
+    joint_gradient,
+)
