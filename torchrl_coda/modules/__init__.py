@@ -1,1 +1,16 @@
 """Actors and critics used by the learners."""
+
+from torchrl_coda.modules.actors import (  # noqa: E402
+    AgentGRUCell,
+    AgentLinear,
+    BiasActor,
+    BiasActorConfig,
+    GRUActor,
+    GRUActorConfig,
+)
+from torchrl_coda.modules.critics import (  # noqa: E402
+    CentralisedCritic,
+    CentralisedCriticConfig,
+    CentralisedStateValue,
+    KnownRewardCritic,
+)
