@@ -1,0 +1,133 @@
+"""The paper's "CDF normaliser": per-channel empirical-CDF uniformisation, then logit.
+
+Forward, per channel c (paper App. "Ensuring diffusion occurs in unconstrained space")::
+
+    u = F_c(x)                      piecewise-linear empirical CDF through K knots
+    z = logit(u)                    u in [u_0, u_{K-1}] = [1/(2T), 1 - 1/(2T)]: never +-inf
+
+Inverse: ``x = F_c^{-1}(sigmoid(z))`` with ``sigmoid(z)`` clipped to ``[u_0, u_{K-1}]``, so the
+inverse lands in ``[min_c, max_c]`` of the training data: bounded variables (actions in
+[-1, 1], terminal flags in {0, 1}) keep their bounds exactly. The inverse is piecewise linear
+in ``u`` and therefore differentiable almost everywhere, which policy guidance relies on.
+Knot levels follow the ``(rank - 1/2)/T`` plotting positions; tied values (e.g. flags) map to
+the middle of their CDF step.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def _interp(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor, right: bool) -> torch.Tensor:
+    """Batched piecewise-linear interpolation. ``x [C, M]``, ``xp, fp [C, K]`` -> ``[C, M]``."""
+    k = xp.shape[-1]
+    if k == 1:
+        return fp.expand_as(x)
+    idx = torch.searchsorted(xp, x.contiguous(), right=right).clamp(1, k - 1)
+    x0, x1 = xp.gather(-1, idx - 1), xp.gather(-1, idx)
+    f0, f1 = fp.gather(-1, idx - 1), fp.gather(-1, idx)
+    span = x1 - x0
+    w = torch.where(span > 0, (x - x0) / torch.where(span > 0, span, 1), 0).clamp(0, 1)
+    return f0 + w * (f1 - f0)
+
+
+class CDFNormalizer(nn.Module):
+    """Per-channel empirical CDF + logit normaliser for ``[..., C, H]`` or ``[..., C]`` tensors.
+
+    Args:
+        num_channels: C.
+        num_knots: K, the number of CDF knots kept per channel (quantiles of the data).
+        channel_dim: which axis holds the channels in :meth:`forward` / :meth:`inverse`
+            (``-2`` for ``[B, C, H]`` trajectories).
+    """
+
+    def __init__(self, num_channels: int, num_knots: int = 1024, channel_dim: int = -2):
+        super().__init__()
+        if num_knots < 2:
+            raise ValueError(f"num_knots must be >= 2, got {num_knots}")
+        self.num_knots = num_knots
+        self.channel_dim = channel_dim
+        self.register_buffer("knots", torch.zeros(num_channels, num_knots))
+        self.register_buffer("levels", torch.linspace(0.25, 0.75, num_knots).expand(num_channels, -1).clone())
+        self.register_buffer("fitted", torch.tensor(False))
+
+    @property
+    def num_channels(self) -> int:
+        return self.knots.shape[0]
+
+    @torch.no_grad()
+    def fit(self, data: torch.Tensor) -> "CDFNormalizer":
+        """Fit on flat data ``[T, C]``.
+
+        Raises:
+            ValueError: on an empty input, a wrong channel count or non-finite values.
+        """
+        if data.ndim != 2 or data.shape[1] != self.num_channels:
+            raise ValueError(
+                f"CDFNormalizer.fit expects [T, {self.num_channels}] data, got {list(data.shape)}"
+            )
+        t = data.shape[0]
+        if t == 0:
+            raise ValueError("CDFNormalizer.fit got an empty dataset (T = 0)")
+        if not torch.isfinite(data).all():
+            bad = (~torch.isfinite(data)).any(0).nonzero().flatten().tolist()
+            raise ValueError(f"CDFNormalizer.fit: non-finite values in channels {bad}")
+        k = min(self.num_knots, t)
+        sorted_data = data.to(torch.float64).sort(dim=0).values.T  # [C, T]
+        pos = torch.linspace(0, t - 1, k, dtype=torch.float64)
+        lo, hi = pos.floor().long(), pos.ceil().long()
+        frac = pos - lo
+        knots = sorted_data[:, lo] * (1 - frac) + sorted_data[:, hi] * frac
+        levels = ((pos + 0.5) / t).expand(self.num_channels, -1)
+        if k < self.num_knots:  # pad by repeating the last knot (a flat, unused segment)
+            pad = self.num_knots - k
+            knots = torch.cat([knots, knots[:, -1:].expand(-1, pad)], dim=1)
+            levels = torch.cat([levels, levels[:, -1:].expand(-1, pad)], dim=1)
+        self.knots.copy_(knots.to(self.knots.dtype))
+        self.levels.copy_(levels.to(self.levels.dtype))
+        self.fitted.fill_(True)
+        return self
+
+    def _to_rows(self, x: torch.Tensor) -> tuple[torch.Tensor, tuple]:
+        cd = self.channel_dim % x.ndim
+        if x.shape[cd] != self.num_channels:
+            raise ValueError(
+                f"expected {self.num_channels} channels on dim {self.channel_dim}, got shape "
+                f"{list(x.shape)}"
+            )
+        moved = x.movedim(cd, 0)
+        return moved.reshape(self.num_channels, -1), (cd, moved.shape)
+
+    @staticmethod
+    def _from_rows(rows: torch.Tensor, info: tuple) -> torch.Tensor:
+        cd, shape = info
+        return rows.reshape(shape).movedim(0, cd)
+
+    def _check_fitted(self):
+        if not bool(self.fitted):
+            raise RuntimeError("CDFNormalizer is not fitted: call fit(data) first")
+
+    def cdf(self, x: torch.Tensor) -> torch.Tensor:
+        """Uniformise: ``x -> u`` in ``[u_0, u_{K-1}]`` (ties map to their CDF step's middle)."""
+        self._check_fitted()
+        rows, info = self._to_rows(x)
+        knots, levels = self.knots.to(rows.dtype), self.levels.to(rows.dtype)
+        u = 0.5 * (_interp(rows, knots, levels, True) + _interp(rows, knots, levels, False))
+        return self._from_rows(u, info)
+
+    def inverse_cdf(self, u: torch.Tensor) -> torch.Tensor:
+        """``u -> x`` in ``[min, max]`` of the training data, differentiable in ``u``."""
+        self._check_fitted()
+        rows, info = self._to_rows(u)
+        knots, levels = self.knots.to(rows.dtype), self.levels.to(rows.dtype)
+        rows = torch.minimum(torch.maximum(rows, levels[:, :1]), levels[:, -1:])
+        return self._from_rows(_interp(rows, levels, knots, True), info)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalise: ``z = logit(F(x))``."""
+        return torch.logit(self.cdf(x))
+
+    def inverse(self, z: torch.Tensor) -> torch.Tensor:
+        """Denormalise: ``x = F^{-1}(sigmoid(z))``."""
+        return self.inverse_cdf(torch.sigmoid(z))

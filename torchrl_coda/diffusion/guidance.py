@@ -1,0 +1,241 @@
+"""Guidance: CODA policy guidance (paper Algorithm 1) and classifier-free guidance.
+
+Both are wrappers: :class:`PolicyGuidance` becomes a sampler *step hook* (see
+:func:`torchrl_coda.diffusion.sampler.heun_sampler`), :class:`CFGDenoiser` wraps the denoiser.
+Neither touches the sampler's random stream, so scale 0 reproduces unguided sampling bit for bit.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from torchrl_coda.data.normalization import CDFNormalizer
+from torchrl_coda.data.trajectories import TrajectoryLayout
+
+# ------------------------------------------------------------------------ schedules
+
+
+def guidance_schedule(name: str, num_steps: int) -> torch.Tensor:
+    """Per-step multipliers ``lambda_n / lambda`` for ``n = 0 .. N-1``.
+
+    * ``"cosine"`` (default; policy-guided diffusion's schedule, used by CODA):
+      ``(1 - n/N) + 0.3 sin(pi (n+1)/N)``, and 0 on the last step;
+    * ``"constant"``: 1 on every step but the last, which gets 0;
+    * ``"linear"``: ``1 - n/N``, 0 on the last step.
+
+    Args:
+        name: schedule name.
+        num_steps: N, the sampler's number of steps.
+
+    Returns:
+        ``[N]`` float64 multipliers.
+    """
+    n = torch.arange(num_steps, dtype=torch.float64)
+    if name == "cosine":
+        w = (1 - n / num_steps) + 0.3 * torch.sin(math.pi * (n + 1) / num_steps)
+    elif name == "constant":
+        w = torch.ones(num_steps, dtype=torch.float64)
+    elif name == "linear":
+        w = 1 - n / num_steps
+    else:
+        raise ValueError(f"unknown guidance schedule {name!r}; use 'cosine', 'constant' or 'linear'")
+    w[-1] = 0.0
+    return w
+
+
+# ------------------------------------------------------------------------ policy log-likelihood
+
+
+def _is_probabilistic(policy) -> bool:
+    return hasattr(policy, "get_dist")
+
+
+def policy_log_prob(
+    policy: TensorDictModuleBase,
+    td: TensorDictBase,
+    action_key,
+    *,
+    surrogate_std: float = 1.0,
+    low: float = -1.0,
+    high: float = 1.0,
+) -> torch.Tensor:
+    """``sum_i log pi_i(a^i | o^i)`` per time step, ``[B, H]``.
+
+    Deterministic actors (any module that writes ``action_key``) use the Gaussian surrogate
+    ``N(a; mu(o), surrogate_std^2)`` up to its constant; TorchRL ``ProbabilisticActor``s use
+    ``get_dist(td).log_prob(a)`` with ``a`` clamped just inside ``[low, high]`` (TanhNormal's
+    support is open). The policy's own outputs are computed without grad: only the
+    dependence on the action in ``td`` is differentiated.
+
+    Args:
+        policy: the live policy (deterministic actor or ``ProbabilisticActor``).
+        td: ``[B, H]`` transitions holding observations and the actions to score.
+        action_key: nested key of the actions, ``[B, H, N, A]``.
+        surrogate_std: std of the Gaussian surrogate.
+        low, high: the action box.
+    """
+    action = td.get(action_key)
+    inputs = td.exclude(action_key)
+    batch = td.batch_dims
+    if _is_probabilistic(policy):
+        with torch.no_grad():
+            dist = policy.get_dist(inputs)
+        eps = 1e-5 * (high - low)
+        lp = dist.log_prob(action.clamp(low + eps, high - eps))
+        # TanhNormal / Independent give [B, H, N]; elementwise distributions give [B, H, N, A]
+        return lp.reshape(*td.batch_size, -1).sum(-1)
+    with torch.no_grad():
+        mean = policy(inputs.clone(False)).get(action_key)
+    if mean.shape != action.shape:
+        raise ValueError(
+            f"policy output {action_key!r} has shape {list(mean.shape)}, the trajectories' "
+            f"action channels give {list(action.shape)}"
+        )
+    sq = (action - mean).pow(2).flatten(batch).sum(-1)
+    return -0.5 * sq / surrogate_std**2
+
+
+class PolicyGuidance:
+    """CODA classifier guidance toward the current joint policy (paper Algorithm 1).
+
+    At each denoising step n (after the churn and the denoiser call)::
+
+        x_bar  -> (a_bar, o_bar)  through the inverse normaliser
+        g      = grad_{z_a} sum_t sum_i log pi_i(a_bar_t^i | o_bar_t^i)     (action channels only)
+        g_hat  = g / ||g||_2           (per trajectory, over its whole action block)
+        x_hat[action channels] += lambda_n g_hat
+
+    The samples then target ``p(tau) exp(lambda sum_t log pi(a_t | o_t))`` (paper eq. 10).
+
+    Args:
+        policy: the live joint policy (held by reference; never copied or put in eval mode).
+        scale: lambda >= 0 (paper: 0.6 to 1.0 on MaMuJoCo).
+        schedule: per-step shape of lambda_n (:func:`guidance_schedule`), default ``"cosine"``.
+        surrogate_std: std of the Gaussian surrogate for deterministic actors.
+        log_prob: optional custom ``f(policy, td [B, H]) -> [B, H]`` replacing
+            :func:`policy_log_prob`.
+        recurrent: add an ``"is_init"`` ``[B, H, 1]`` key (True at t = 0) so that TorchRL
+            recurrent modules (GRU actors) treat each window as one sequence.
+    """
+
+    def __init__(
+        self,
+        policy,
+        scale: float = 1.0,
+        *,
+        schedule: str = "cosine",
+        surrogate_std: float = 1.0,
+        log_prob: Callable[[object, TensorDictBase], torch.Tensor] | None = None,
+        recurrent: bool = True,
+    ):
+        scale = float(scale)
+        if not math.isfinite(scale) or scale < 0:
+            raise ValueError(f"guidance scale must be finite and >= 0, got {scale}")
+        if not surrogate_std > 0:
+            raise ValueError(f"surrogate_std must be > 0, got {surrogate_std}")
+        guidance_schedule(schedule, 2)  # validate the name early
+        self.policy = policy
+        self.scale = scale
+        self.schedule = schedule
+        self.surrogate_std = surrogate_std
+        self.log_prob = log_prob
+        self.recurrent = recurrent
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(scale={self.scale}, schedule={self.schedule!r})"
+
+    def trajectory_log_prob(self, td: TensorDictBase, layout: TrajectoryLayout) -> torch.Tensor:
+        """``[B]`` sum over horizon and agents of the policy log-likelihood of ``td``'s actions."""
+        if self.log_prob is not None:
+            lp = self.log_prob(self.policy, td)
+        else:
+            lp = policy_log_prob(
+                self.policy,
+                td,
+                layout.keys.action,
+                surrogate_std=self.surrogate_std,
+                low=layout.action_low,
+                high=layout.action_high,
+            )
+        return lp.reshape(td.shape[0], -1).sum(-1)
+
+    def policy_inputs(self, x: torch.Tensor, layout: TrajectoryLayout) -> TensorDict:
+        """Transitions ``[B, H]`` (observations, state, actions) from channels ``[B, C, H]``."""
+        b, _, h = x.shape
+        xt = x.transpose(1, 2)
+        k = layout.keys
+        td = TensorDict(
+            {
+                k.observation: xt[..., layout.slice("observation")].reshape(
+                    b, h, layout.n_agents, layout.obs_dim
+                ),
+                k.action: xt[..., layout.slice("action")].reshape(
+                    b, h, layout.n_agents, layout.action_dim
+                ),
+            },
+            batch_size=[b, h],
+            device=x.device,
+        )
+        if layout.state_dim:
+            td.set(k.state, xt[..., layout.slice("state")])
+        if self.recurrent:
+            is_init = torch.zeros(b, h, 1, dtype=torch.bool, device=x.device)
+            is_init[:, 0] = True
+            td.set("is_init", is_init)
+        return td
+
+    def step_hook(self, layout: TrajectoryLayout, normalizer: CDFNormalizer):
+        """Bind to a model's layout and normaliser; returns the sampler step hook."""
+        acts = layout.action_channels
+
+        def hook(x_hat, denoised, sigma_hat, step, num_steps):
+            lam = self.scale * float(guidance_schedule(self.schedule, num_steps)[step])
+            if lam == 0.0:
+                return x_hat
+            with torch.enable_grad():
+                z = denoised.detach()
+                z_act = z[:, acts].clone().requires_grad_(True)
+                z_full = torch.cat([z[:, : acts.start], z_act, z[:, acts.stop :]], dim=1)
+                x_bar = normalizer.inverse(z_full)
+                logp = self.trajectory_log_prob(self.policy_inputs(x_bar, layout), layout)
+                (g,) = torch.autograd.grad(logp.sum(), z_act)
+            g = torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0)
+            norm = g.flatten(1).norm(dim=1).clamp_min(1e-12).view(-1, 1, 1)
+            out = x_hat.clone()
+            out[:, acts] += lam * (g / norm)
+            return out
+
+        return hook
+
+
+class CFGDenoiser:
+    """Classifier-free guidance ``D~(x; sigma, y) = (1 + w) D(x; sigma, y) - w D(x; sigma)``.
+
+    Args:
+        denoiser: an :class:`EDMPrecond` trained with condition dropout.
+        cond: the condition ``y`` ``[B, Y]`` (one row per sample).
+        scale: w >= 0 (paper: 1.0); ``w = 0`` is the plain conditional model.
+    """
+
+    def __init__(self, denoiser, cond: torch.Tensor, scale: float = 1.0):
+        scale = float(scale)
+        if not math.isfinite(scale) or scale < 0:
+            raise ValueError(f"CFG scale must be finite and >= 0, got {scale}")
+        self.denoiser, self.cond, self.scale = denoiser, cond, scale
+
+    def __call__(self, x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
+        if self.scale == 0.0:
+            return self.denoiser(x, sigma, self.cond)
+        b = x.shape[0]
+        mask = torch.ones(2 * b, dtype=torch.bool, device=x.device)
+        mask[b:] = False
+        both = self.denoiser(
+            torch.cat([x, x]), torch.cat([sigma, sigma]), torch.cat([self.cond, self.cond]), mask
+        )
+        cond, uncond = both[:b], both[b:]
+        return (1 + self.scale) * cond - self.scale * uncond

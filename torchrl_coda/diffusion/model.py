@@ -1,0 +1,450 @@
+"""``TrajectoryDiffusion``: the one object that owns a trained CODA diffusion model.
+
+It holds the channel layout, the CDF normaliser, the EDM-preconditioned temporal U-Net (and its
+EMA), the optimiser and the config; it fits on offline transitions, samples ``[n, H]``
+TensorDicts in TorchRL's transition layout (optionally policy-guided or CFG-conditioned) and
+saves/loads as one file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import tempfile
+from dataclasses import dataclass, field
+from typing import Callable
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tqdm.auto import tqdm
+
+from torchrl_coda.data.keys import TransitionKeys
+from torchrl_coda.data.normalization import CDFNormalizer
+from torchrl_coda.data.trajectories import (
+    TrajectoryLayout,
+    episode_ends,
+    gather_windows,
+    window_starts,
+)
+from torchrl_coda.diffusion.ema import make_ema
+from torchrl_coda.diffusion.guidance import CFGDenoiser, PolicyGuidance
+from torchrl_coda.diffusion.loss import EDMLossConfig, edm_loss
+from torchrl_coda.diffusion.precond import EDMPrecond
+from torchrl_coda.diffusion.sampler import HeunSamplerConfig, heun_sampler
+from torchrl_coda.diffusion.schedule import karras_sigmas
+from torchrl_coda.diffusion.unet1d import TemporalUNet1D, UNet1DConfig
+
+Condition = Callable[[TensorDictBase, torch.Generator | None], torch.Tensor]
+CHECKPOINT_FORMAT = 1
+
+
+@dataclass
+class DiffusionConfig:
+    """Everything that defines a trajectory diffusion model (paper App. "Diffusion Models").
+
+    Attributes:
+        horizon: H, time steps per trajectory (MaMuJoCo 20, polynomial games 1).
+        unet: denoiser architecture (width 16, 2 levels, kernel 3 by default).
+        loss: training-noise distribution (P_mean -1.2, P_std 1.2).
+        sampler: EDM Algorithm 2 settings (40 steps, sigma in [0.002, 80], rho 7).
+        sigma_data: std of the normalised data; ``None`` estimates it from the data at fit.
+        cond_dim: size of the CFG condition (0: unconditional model).
+        cond_dropout: probability of dropping the condition in training (paper 0.1).
+        lr: Adam learning rate (paper 1e-3 MaMuJoCo, 1e-2 polynomial games).
+        batch_size: training batch (paper 1000).
+        grad_clip: max gradient norm (``None``: no clipping).
+        ema_decay: decay of the weight EMA used for sampling.
+        num_knots: CDF knots per channel.
+        sample_batch_size: trajectories per sampler call (bounds memory).
+    """
+
+    horizon: int = 20
+    unet: UNet1DConfig = field(default_factory=UNet1DConfig)
+    loss: EDMLossConfig = field(default_factory=EDMLossConfig)
+    sampler: HeunSamplerConfig = field(default_factory=HeunSamplerConfig)
+    sigma_data: float | None = None
+    cond_dim: int = 0
+    cond_dropout: float = 0.1
+    lr: float = 1e-3
+    batch_size: int = 1000
+    grad_clip: float | None = 1.0
+    ema_decay: float = 0.999
+    num_knots: int = 1024
+    sample_batch_size: int = 4096
+
+    def __post_init__(self):
+        if self.horizon < 1:
+            raise ValueError(f"DiffusionConfig.horizon must be >= 1, got {self.horizon}")
+        if not 0.0 <= self.cond_dropout < 1.0:
+            raise ValueError(f"DiffusionConfig.cond_dropout must be in [0, 1), got {self.cond_dropout}")
+        if self.sigma_data is not None and not self.sigma_data > 0:
+            raise ValueError(f"DiffusionConfig.sigma_data must be > 0 or None, got {self.sigma_data}")
+        for name in ("lr", "batch_size", "sample_batch_size"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"DiffusionConfig.{name} must be > 0, got {getattr(self, name)}")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "DiffusionConfig":
+        """Build from a (possibly nested) dict; unknown keys raise a ``TypeError`` naming them."""
+        nested = {"unet": UNet1DConfig, "loss": EDMLossConfig, "sampler": HeunSamplerConfig}
+        d = dict(d)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise TypeError(f"unknown DiffusionConfig keys {unknown}; known keys: {sorted(known)}")
+        for name, sub in nested.items():
+            if isinstance(d.get(name), dict):
+                sub_known = {f.name for f in dataclasses.fields(sub)}
+                bad = sorted(set(d[name]) - sub_known)
+                if bad:
+                    raise TypeError(f"unknown DiffusionConfig.{name} keys {bad}; known: {sorted(sub_known)}")
+                d[name] = sub(**d[name])
+        if isinstance(d.get("unet"), UNet1DConfig):
+            d["unet"].dim_mults = tuple(d["unet"].dim_mults)
+        return cls(**d)
+
+
+def _flat_transitions(data) -> TensorDictBase:
+    """Offline data as a flat ``[T]`` TensorDict: accepts TensorDicts and TorchRL replay buffers."""
+    if hasattr(data, "storage") and hasattr(data, "sample"):  # a TorchRL ReplayBuffer / dataset
+        n = len(data)
+        if n == 0:
+            raise ValueError("the replay buffer is empty")
+        data = data.storage.get(torch.arange(n)) if hasattr(data.storage, "get") else data[:n]
+    if not isinstance(data, TensorDictBase):
+        raise TypeError(f"expected a TensorDict or a TorchRL replay buffer, got {type(data).__name__}")
+    return data
+
+
+def _validate_values(td: TensorDictBase, layout: TrajectoryLayout) -> None:
+    k = layout.keys
+    for key in [k.observation, k.action, k.reward] + ([k.state] if layout.state_dim else []):
+        v = td.get(key)
+        if v.is_floating_point() and not torch.isfinite(v).all():
+            n_bad = int((~torch.isfinite(v)).sum())
+            raise ValueError(f"field {key!r} has {n_bad} NaN/inf values; clean the dataset first")
+    act = td.get(k.action)
+    lo, hi = float(act.min()), float(act.max())
+    if lo < layout.action_low or hi > layout.action_high:
+        raise ValueError(
+            f"field {k.action!r} has values in [{lo:.4g}, {hi:.4g}], outside the action bounds "
+            f"[{layout.action_low}, {layout.action_high}]; clip the data or pass the right bounds"
+        )
+
+
+class TrajectoryDiffusion(torch.nn.Module):
+    """EDM trajectory diffusion over joint multi-agent windows, with CODA guidance.
+
+    Build with :meth:`from_data` (layout inferred from transitions) or :meth:`from_specs`
+    (from a TorchRL env's specs), :meth:`fit` it, then :meth:`sample`.
+
+    Args:
+        layout: the channel layout.
+        config: the model config.
+        sigma_data: std of the normalised data (overrides ``config.sigma_data``).
+    """
+
+    def __init__(self, layout: TrajectoryLayout, config: DiffusionConfig | None = None,
+                 sigma_data: float | None = None):
+        super().__init__()
+        self.layout = layout
+        self.config = config or DiffusionConfig()
+        c = layout.num_channels
+        sd = sigma_data or self.config.sigma_data or math.pi / math.sqrt(3.0)
+        self.normalizer = CDFNormalizer(c, self.config.num_knots)
+        net = TemporalUNet1D(c, self.config.horizon, self.config.cond_dim, self.config.unet)
+        self.denoiser = EDMPrecond(net, sd)
+        self.ema = make_ema(self.denoiser, self.config.ema_decay)
+        self.optimizer = torch.optim.Adam(self.denoiser.parameters(), lr=self.config.lr)
+        self.step = 0
+        self._data: dict | None = None
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_data(cls, data, config: DiffusionConfig | None = None,
+                  keys: TransitionKeys | None = None, **bounds) -> "TrajectoryDiffusion":
+        """A model whose layout and normaliser come from offline transitions (flat ``[T]``)."""
+        td = _flat_transitions(data)
+        if td.batch_dims == 2:
+            td = td.reshape(-1)
+        layout = TrajectoryLayout.from_tensordict(td, keys, **bounds)
+        model = cls(layout, config)
+        model.prepare_data(td)
+        return model
+
+    @classmethod
+    def from_specs(cls, observation_spec, action_spec, horizon: int = 20,
+                   config: DiffusionConfig | None = None, group: str = "agent",
+                   state_key: str = "state") -> "TrajectoryDiffusion":
+        """A model whose channel layout comes from a TorchRL env's full observation/action specs."""
+        config = dataclasses.replace(config or DiffusionConfig(), horizon=horizon)
+        return cls(TrajectoryLayout.from_specs(observation_spec, action_spec, group, state_key), config)
+
+    @property
+    def device(self) -> torch.device:
+        return self.normalizer.knots.device
+
+    # ------------------------------------------------------------------ data
+    def prepare_data(self, data) -> None:
+        """Validate offline transitions, fit the normaliser (once) and index the windows.
+
+        Flat data ``[T]`` are cut into every length-H window inside an episode; windowed
+        data ``[B, H]`` are used as they are.
+
+        Raises:
+            ValueError / KeyError naming the field for bad data (see README "Bad input").
+        """
+        td = _flat_transitions(data)
+        h = self.config.horizon
+        self.layout.check(td)
+        if td.numel() == 0:
+            raise ValueError("the dataset is empty")
+        _validate_values(td, self.layout)
+        if td.batch_dims == 2:
+            if td.shape[1] != h:
+                raise ValueError(f"windowed data have H = {td.shape[1]}, the model has horizon {h}")
+            flat = self.layout.to_channels(td).transpose(1, 2).reshape(-1, self.layout.num_channels)
+            starts = torch.arange(td.shape[0]) * h
+        elif td.batch_dims == 1:
+            ends = episode_ends(td)
+            if not bool(ends.any()) and h > 1:
+                raise ValueError(
+                    "the dataset has no episode ends (('next','done') is never True): mark "
+                    "episode ends or give an 'episode' id key"
+                )
+            flat = self.layout.to_channels(td)
+            starts = window_starts(ends, h)
+            if starts.numel() == 0:
+                raise ValueError(
+                    f"horizon H = {h} is longer than every episode in the dataset; use a "
+                    "smaller horizon"
+                )
+        else:
+            raise ValueError(f"data must have batch [T] or [B, H], got {list(td.batch_size)}")
+        flat = flat.to(self.device)
+        if not bool(self.normalizer.fitted):
+            self.normalizer.fit(flat)
+            if self.config.sigma_data is None:
+                z = self.normalizer(flat.T).T
+                sd = float(z.std())
+                self.denoiser.sigma_data.fill_(sd if sd > 1e-3 else 1.0)
+                self.ema.module.sigma_data.fill_(float(self.denoiser.sigma_data))
+        self._data = {"raw": flat, "norm": self.normalizer(flat.T).T.contiguous(),
+                      "starts": starts.to(self.device)}
+
+    @property
+    def num_windows(self) -> int:
+        return 0 if self._data is None else int(self._data["starts"].numel())
+
+    # ------------------------------------------------------------------ training
+    def fit(
+        self,
+        data=None,
+        steps: int = 10_000,
+        *,
+        condition: Condition | None = None,
+        generator: torch.Generator | None = None,
+        progress: bool = True,
+        checkpoint_path: str | os.PathLike | None = None,
+        checkpoint_every: int = 1000,
+        callback: Callable[[int, float], None] | None = None,
+    ) -> list[float]:
+        """Train the denoiser for ``steps`` Adam steps on random windows of the data.
+
+        Args:
+            data: offline transitions (``[T]`` TensorDict, ``[B, H]`` windows, or a TorchRL
+                replay buffer); ``None`` reuses the data given before.
+            steps: number of *additional* gradient steps.
+            condition: for a conditional model (``cond_dim > 0``), maps a batch of raw windows
+                ``[B, H]`` (and the generator) to conditions ``[B, cond_dim]``; dropped with
+                probability ``cond_dropout``.
+            generator: source of all training randomness (batches, noise, dropout).
+            progress: show a tqdm bar.
+            checkpoint_path: if given, save there (atomically) every ``checkpoint_every`` steps
+                and at the end.
+            callback: called as ``callback(step, loss)`` after every step.
+
+        Returns:
+            The loss of each step.
+        """
+        if data is not None:
+            self.prepare_data(data)
+        if self._data is None:
+            raise ValueError("fit() needs data the first time it is called")
+        if (self.config.cond_dim > 0) != (condition is not None):
+            raise ValueError(
+                "a conditional model (cond_dim > 0) needs condition=..., an unconditional one "
+                f"takes none (cond_dim = {self.config.cond_dim})"
+            )
+        h, dev = self.config.horizon, self.device
+        starts, norm, raw = self._data["starts"], self._data["norm"], self._data["raw"]
+        losses = []
+        self.denoiser.train()
+        bar = tqdm(range(steps), desc="diffusion fit", disable=not progress, leave=False)
+        for _ in bar:
+            pick = torch.randint(starts.numel(), (self.config.batch_size,), generator=generator,
+                                 device="cpu").to(dev)
+            x = gather_windows(norm, starts[pick], h)
+            cond = mask = None
+            if condition is not None:
+                windows = self.layout.from_channels(gather_windows(raw, starts[pick], h))
+                cond = condition(windows, generator).to(dev, torch.float32)
+                keep = torch.rand(x.shape[0], generator=generator) >= self.config.cond_dropout
+                mask = keep.to(dev)
+            loss = edm_loss(self.denoiser, x, self.config.loss, cond=cond, cond_mask=mask,
+                            generator=generator)
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if self.config.grad_clip is not None:
+                torch.nn.utils.clip_grad_norm_(self.denoiser.parameters(), self.config.grad_clip)
+            self.optimizer.step()
+            self.ema.update_parameters(self.denoiser)
+            self.step += 1
+            value = float(loss.detach())
+            losses.append(value)
+            if callback is not None:
+                callback(self.step, value)
+            if progress and self.step % 50 == 0:
+                bar.set_postfix(loss=f"{value:.4f}")
+            if checkpoint_path is not None and self.step % checkpoint_every == 0:
+                self.save(checkpoint_path)
+        if checkpoint_path is not None:
+            self.save(checkpoint_path)
+        self.denoiser.eval()
+        return losses
+
+    # ------------------------------------------------------------------ sampling
+    @torch.no_grad()
+    def sample_channels(
+        self,
+        n: int,
+        *,
+        guidance: PolicyGuidance | None = None,
+        cond: torch.Tensor | None = None,
+        cfg_scale: float = 1.0,
+        generator: torch.Generator | None = None,
+        use_ema: bool = True,
+        normalized: bool = False,
+    ) -> torch.Tensor:
+        """Sample ``[n, C, H]`` trajectories (original units unless ``normalized``)."""
+        if n < 1:
+            raise ValueError(f"n must be >= 1, got {n}")
+        if not bool(self.normalizer.fitted):
+            raise RuntimeError("the model has no fitted normaliser: fit() or load() it first")
+        if cond is not None:
+            if self.config.cond_dim == 0:
+                raise ValueError("this model is unconditional (cond_dim = 0); cond must be None")
+            cond = torch.as_tensor(cond, dtype=torch.float32, device=self.device)
+            if cond.ndim == 1:
+                cond = cond.expand(n, -1)
+            if cond.shape != (n, self.config.cond_dim):
+                raise ValueError(f"cond must be [{n}, {self.config.cond_dim}], got {list(cond.shape)}")
+        s = self.config.sampler
+        sigmas = karras_sigmas(s.num_steps, s.sigma_min, s.sigma_max, s.rho)
+        net = self.ema.module if use_ema else self.denoiser
+        hook = guidance.step_hook(self.layout, self.normalizer) if guidance is not None else None
+        out = []
+        c, h = self.layout.num_channels, self.config.horizon
+        for lo in range(0, n, self.config.sample_batch_size):
+            b = min(self.config.sample_batch_size, n - lo)
+            if cond is not None:
+                den = CFGDenoiser(net, cond[lo : lo + b], cfg_scale)
+            else:
+                den = net
+            latents = torch.randn((b, c, h), generator=generator, device=self.device)
+            z = heun_sampler(den, latents, sigmas, S_churn=s.S_churn, S_min=s.S_min,
+                             S_max=s.S_max, S_noise=s.S_noise, generator=generator, step_hook=hook)
+            out.append(z if normalized else self.normalizer.inverse(z))
+        x = torch.cat(out)
+        if not normalized:
+            acts = self.layout.action_channels
+            x[:, acts] = x[:, acts].clamp(self.layout.action_low, self.layout.action_high)
+        return x
+
+    def sample(self, n: int, **kwargs) -> TensorDict:
+        """Sample ``n`` trajectories as a ``[n, H]`` TensorDict in TorchRL's transition layout.
+
+        Keyword arguments are those of :meth:`sample_channels` (``guidance``, ``cond``,
+        ``cfg_scale``, ``generator``, ``use_ema``). Every row has ``"synthetic" = True``;
+        ``"mask"`` is False at the last step, whose next observation is unknown.
+        """
+        return self.layout.from_channels(self.sample_channels(n, **kwargs))
+
+    # ------------------------------------------------------------------ checkpoints
+    def state(self) -> dict:
+        return {
+            "format": CHECKPOINT_FORMAT,
+            "layout": self.layout.to_dict(),
+            "config": self.config.to_dict(),
+            "denoiser": self.denoiser.state_dict(),
+            "ema": self.ema.state_dict(),
+            "normalizer": self.normalizer.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "step": self.step,
+        }
+
+    def save(self, path: str | os.PathLike) -> None:
+        """Write weights, EMA, normaliser, optimiser, layout, config and step to one file, atomically."""
+        atomic_save(self.state(), path)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, map_location=None) -> "TrajectoryDiffusion":
+        """Rebuild a model saved with :meth:`save`."""
+        state = load_checkpoint(path, map_location)
+        for key in ("layout", "config", "denoiser", "ema", "normalizer"):
+            if key not in state:
+                raise ValueError(f"checkpoint {os.fspath(path)!r} is not a TrajectoryDiffusion "
+                                 f"checkpoint (missing {key!r})")
+        model = cls(TrajectoryLayout(**state["layout"]), DiffusionConfig.from_dict(state["config"]))
+        model.load_state(state)
+        return model
+
+    def load_state(self, state: dict) -> None:
+        """Load a :meth:`state` dict into this model; a mismatching layout raises ``ValueError``."""
+        if state.get("layout") != self.layout.to_dict():
+            raise ValueError(
+                f"checkpoint layout {state.get('layout')} does not match this model's layout "
+                f"{self.layout.to_dict()}"
+            )
+        self.denoiser.load_state_dict(state["denoiser"])
+        self.ema.load_state_dict(state["ema"])
+        self.normalizer.load_state_dict(state["normalizer"])
+        if "optimizer" in state:
+            self.optimizer.load_state_dict(state["optimizer"])
+        self.step = int(state.get("step", 0))
+
+
+def atomic_save(obj, path: str | os.PathLike) -> None:
+    """``torch.save`` to a temporary file in the same folder, then ``os.replace`` onto ``path``."""
+    path = os.fspath(path)
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pt", dir=folder)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def load_checkpoint(path: str | os.PathLike, map_location=None) -> dict:
+    """Load a checkpoint dict; a truncated or corrupt file raises ``ValueError`` naming the path."""
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"no checkpoint at {path!r}")
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as err:  # zip/pickle errors for truncated files
+        raise ValueError(f"checkpoint {path!r} is truncated or corrupt: {err}") from err
+    if not isinstance(state, dict):
+        raise ValueError(f"checkpoint {path!r} does not hold a dict")
+    return state
