@@ -1,0 +1,107 @@
+"""VaultDataset: transitions, H-step windows within episodes, memmap cache with completion marker."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("tensorstore")
+
+from torchrl.data.datasets import BaseDatasetExperienceReplay, load_dataset  # noqa: E402
+
+from torchrl_coda.data.datasets import MARKER, VaultDataset  # noqa: E402
+from torchrl_coda.data.vault import write_vault  # noqa: E402
+
+torch.set_num_threads(1)
+LENGTHS = [3, 7, 12, 5, 9]  # episode lengths; the first is shorter than the window
+
+
+def _toy_vault(path, lengths=LENGTHS, n=2, seed=0):
+    t = sum(lengths)
+    rng = np.random.default_rng(seed)
+    ends = np.cumsum(lengths) - 1
+    trunc = np.zeros((1, t, n), bool)
+    trunc[0, ends] = True
+    step = np.concatenate([np.arange(k) for k in lengths]).astype(np.float32)
+    obs = np.repeat(np.arange(t, dtype=np.float32)[:, None, None], n, 1).repeat(4, 2)[None]  # obs = row id
+    leaves = {
+        "observations": obs,
+        "actions": rng.uniform(-1, 1, (1, t, n, 2)).astype(np.float32),
+        "rewards": np.repeat(step[None, :, None], n, -1),
+        "terminals": np.zeros((1, t, n), bool),
+        "truncations": trunc,
+        "infos.state": np.repeat(step[:, None], 3, 1)[None],
+    }
+    write_vault(path, "toy", leaves, overwrite=True)
+    return leaves
+
+
+def test_transitions(tmp_path):
+    _toy_vault(tmp_path / "v.vlt")
+    data = VaultDataset(tmp_path / "v.vlt", "toy", batch_size=16, root=tmp_path / "cache")
+    assert isinstance(data, BaseDatasetExperienceReplay)
+    assert len(data) == sum(LENGTHS) and data.num_episodes == len(LENGTHS)
+    s = data.sample()
+    assert s.batch_size == (16,)
+    assert s["agent", "observation"].shape == (16, 2, 4)
+    assert s["next", "agent", "reward"].shape == (16, 2, 1)
+    # observation encodes the row id: next observation is row + 1 unless the row ends its episode
+    row = s["agent", "observation"][:, 0, 0]
+    nxt = s["next", "agent", "observation"][:, 0, 0]
+    end = s["next", "done"].squeeze(-1)
+    assert torch.equal(nxt, torch.where(end, row, row + 1))
+    # TorchRL's dataset registry
+    reg = load_dataset(f"vault:{tmp_path / 'v.vlt'}", uid="toy", batch_size=4, root=tmp_path / "cache")
+    assert reg.sample().batch_size == (4,)
+
+
+def test_windows_never_cross_episode_ends(tmp_path):
+    _toy_vault(tmp_path / "v.vlt")
+    h = 4
+    data = VaultDataset(tmp_path / "v.vlt", "toy", batch_size=64, slice_len=h, root=tmp_path / "cache")
+    torch.manual_seed(0)
+    seen_ends = 0
+    for _ in range(20):
+        w = data.sample()
+        assert w.batch_size == (64, h) and w.names == [None, "time"]
+        ep = w["episode"].squeeze(-1)
+        assert (ep == ep[:, :1]).all()  # one episode per window
+        assert (ep != 0).all()  # the 3-step episode is shorter than H: never sampled
+        row = w["agent", "observation"][..., 0, 0]
+        assert (row[:, 1:] - row[:, :-1] == 1).all()  # consecutive steps
+        done = w["next", "done"].squeeze(-1)
+        assert not done[:, :-1].any()  # an episode end can only be the window's last step
+        seen_ends += int(done[:, -1].sum())
+        # reward = step index within the episode: consecutive too
+        r = w["next", "agent", "reward"][..., 0, 0]
+        assert (r[:, 1:] - r[:, :-1] == 1).all()
+    assert seen_ends > 0  # windows that end exactly at an episode end are sampled
+
+
+def test_cache_rebuilt_if_incomplete_or_stale(tmp_path):
+    leaves = _toy_vault(tmp_path / "v.vlt")
+    cache = tmp_path / "cache"
+    data = VaultDataset(tmp_path / "v.vlt", "toy", batch_size=4, root=cache)
+    marker = data.data_path / MARKER
+    assert json.loads(marker.read_text())["transitions"] == sum(LENGTHS)
+
+    # simulate a crash mid-conversion: marker missing and data garbage
+    marker.unlink()
+    storage = data._storage._storage
+    storage["agent", "observation"].fill_(-7.0)  # writes through to the memmap files
+    del data, storage
+    again = VaultDataset(tmp_path / "v.vlt", "toy", batch_size=4, root=cache)
+    assert marker.is_file()
+    obs = again._storage._storage["agent", "observation"]
+    assert torch.equal(obs, torch.as_tensor(leaves["observations"][0]))
+
+    # a complete cache is reused as is (no conversion): corrupt data survives a reopen
+    again._storage._storage["agent", "observation"][0].fill_(-1.0)
+    reused = VaultDataset(tmp_path / "v.vlt", "toy", batch_size=4, root=cache)
+    assert (reused._storage._storage["agent", "observation"][0] == -1.0).all()
+
+    # the source vault changed: stale cache rebuilt
+    _toy_vault(tmp_path / "v.vlt", lengths=[6, 6])
+    fresh = VaultDataset(tmp_path / "v.vlt", "toy", batch_size=4, root=cache)
+    assert len(fresh) == 12 and fresh.num_episodes == 2

@@ -1,0 +1,200 @@
+"""``VaultDataset``: an OG-MARL / flashbax vault as a TorchRL offline dataset (replay buffer).
+
+The vault is converted once (``torchrl_coda.data.vault.load_vault``) into a memory-mapped TensorDict
+cache under ``root`` (default ``~/.cache/torchrl/vault``, or ``$TORCHRL_CODA_VAULT_CACHE``); a completion
+marker (``.complete.json``, with the source's ``vault_index`` and manifest size/mtime) is written last, and
+a cache without it, or whose marker does not match the source, is rebuilt.
+
+Sampling:
+    * transitions (default): ``sample()`` returns ``[batch_size]`` rows (layout of ``vault.py``);
+    * windows: with ``slice_len=H`` a ``SliceSampler(slice_len=H, trajectories=<"episode" ids>,
+      strict_length=True, output_layout="batch_time")`` draws ``batch_size`` windows of ``H`` consecutive
+      steps of one episode each (never crossing an episode end; episodes shorter than ``H`` are
+      skipped); ``sample()`` returns ``[batch_size, H]`` with dim names ``[None, "time"]``.
+
+Registered with TorchRL as ``load_dataset("vault:<vault_dir>", uid="Replay", batch_size=...)``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from tensordict import TensorDict
+from torchrl.data import SliceSampler
+from torchrl.data.datasets import register_dataset
+from torchrl.data.datasets.common import BaseDatasetExperienceReplay
+from torchrl.data.replay_buffers.samplers import Sampler
+from torchrl.data.replay_buffers.storages import TensorStorage
+from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter, Writer
+
+from torchrl_coda.data.vault import EPISODE, METADATA_FILE, VaultFields, load_vault
+
+__all__ = ["VaultDataset", "VaultDatasetConfig", "default_vault_cache"]
+
+MARKER = ".complete.json"
+
+
+def default_vault_cache() -> Path:
+    """The cache root: ``$TORCHRL_CODA_VAULT_CACHE`` or ``~/.cache/torchrl/vault``."""
+    env = os.environ.get("TORCHRL_CODA_VAULT_CACHE")
+    return Path(env) if env else Path.home() / ".cache" / "torchrl" / "vault"
+
+
+@dataclass
+class VaultDatasetConfig:
+    """Sampling settings of a ``VaultDataset``.
+
+    Args:
+        batch_size: transitions per sample, or windows per sample when ``slice_len`` is set.
+        slice_len: window length ``H`` (``None``: single transitions).
+        root: cache root (``None``: ``default_vault_cache()``).
+    """
+
+    batch_size: int = 256
+    slice_len: int | None = None
+    root: str | None = None
+
+
+class VaultDataset(BaseDatasetExperienceReplay):
+    """A flashbax Vault (v1.x) as a TorchRL ``TensorDictReplayBuffer`` over a memory-mapped cache.
+
+    Args:
+        vault_dir: the vault folder, e.g. ``"../shared/datasets/mamujoco/2halfcheetah.vlt"``.
+        uid: the vault uid, e.g. ``"Replay"`` (``None``: ``vault_dir`` is the uid folder itself).
+        batch_size: transitions per ``sample()``; windows per ``sample()`` if ``slice_len`` is given.
+        slice_len: window length ``H``; samples are then ``[batch_size, H]``, within one episode.
+        root: cache root (default ``default_vault_cache()``).
+        fields: vault leaf names (default OG-MARL's).
+        env: optional TorchRL env; the data must match its specs (checked on conversion).
+        sampler: overrides the sampler chosen from ``slice_len``.
+        writer: defaults to ``ImmutableDatasetWriter``.
+        transform: a TorchRL transform applied to samples.
+        rebuild: ``True`` forces a fresh conversion of the cache.
+        **kwargs: forwarded to ``TensorDictReplayBuffer`` (``prefetch``, ``pin_memory``, ...).
+
+    Examples:
+        >>> data = VaultDataset("../shared/datasets/mamujoco/2halfcheetah.vlt", "Replay", batch_size=256)
+        >>> data.sample()["agent", "observation"].shape
+        torch.Size([256, 2, 12])
+        >>> windows = VaultDataset(".../2halfcheetah.vlt", "Good", batch_size=8, slice_len=20)
+        >>> windows.sample().shape
+        torch.Size([8, 20])
+    """
+
+    def __init__(
+        self,
+        vault_dir: str | os.PathLike,
+        uid: str | None = None,
+        *,
+        batch_size: int = 256,
+        slice_len: int | None = None,
+        root: str | os.PathLike | None = None,
+        fields: VaultFields | None = None,
+        env=None,
+        sampler: Sampler | None = None,
+        writer: Writer | None = None,
+        collate_fn: Callable | None = None,
+        transform=None,
+        rebuild: bool = False,
+        **kwargs,
+    ):
+        self.vault_dir = Path(vault_dir)
+        self.uid = uid
+        self.uid_dir = self.vault_dir if uid is None else self.vault_dir / uid
+        self.fields = fields
+        self.slice_len = slice_len
+        self.root = root if root is not None else default_vault_cache()
+        if rebuild or not self._is_downloaded():
+            data = self._build_cache(env)
+        else:
+            data = TensorDict.load_memmap(self.data_path)
+        if sampler is None and slice_len is not None:
+            # "episode" is stored [T, 1] (DESIGN §3 flag layout); SliceSampler wants 1-D run ids, so
+            # they are passed as a static ``trajectories`` tensor (same effect as traj_key="episode").
+            sampler = SliceSampler(
+                slice_len=slice_len,
+                trajectories=data.get(EPISODE).reshape(-1).clone(),
+                cache_values=True,
+                strict_length=True,
+                truncated_key=None,  # keep the data's own truncation flags
+                output_layout="batch_time",
+            )
+        rb_batch = batch_size * slice_len if slice_len is not None else batch_size
+        super().__init__(
+            storage=TensorStorage(data),
+            sampler=sampler,
+            writer=writer if writer is not None else ImmutableDatasetWriter(),
+            collate_fn=collate_fn,
+            batch_size=rb_batch,
+            transform=transform,
+            **kwargs,
+        )
+
+    # --- BaseDatasetExperienceReplay contract --------------------------------------------------------
+    @property
+    def data_path_root(self) -> Path:
+        import hashlib
+
+        digest = hashlib.sha1(str(self.uid_dir.resolve()).encode()).hexdigest()[:10]
+        return Path(self.root) / f"{self.uid_dir.parent.name}-{digest}"
+
+    @property
+    def data_path(self) -> Path:
+        return self.data_path_root / self.uid_dir.name
+
+    def _source_signature(self) -> dict:
+        manifest = self.uid_dir / "manifest.ocdbt"
+        meta = self.uid_dir / METADATA_FILE
+        sig = {"source": str(self.uid_dir.resolve())}
+        for p in (manifest, meta):
+            if p.exists():
+                st = p.stat()
+                sig[p.name] = [st.st_size, st.st_mtime_ns]
+        return sig
+
+    def _is_downloaded(self) -> bool:
+        marker = self.data_path / MARKER
+        if not marker.is_file():
+            return False
+        try:
+            return json.loads(marker.read_text()).get("signature") == self._source_signature()
+        except (OSError, ValueError):
+            return False
+
+    def _build_cache(self, env) -> TensorDict:
+        td = load_vault(self.uid_dir, None, fields=self.fields, env=env)
+        if self.data_path.exists():
+            shutil.rmtree(self.data_path)
+        self.data_path.parent.mkdir(parents=True, exist_ok=True)
+        td = td.memmap_(self.data_path)
+        marker = {"signature": self._source_signature(), "transitions": td.shape[0],
+                  "episodes": int(td.get(EPISODE).max()) + 1 if td.shape[0] else 0}
+        tmp = self.data_path / (MARKER + ".tmp")
+        tmp.write_text(json.dumps(marker))
+        os.replace(tmp, self.data_path / MARKER)  # the marker is written last
+        return td
+
+    # --- conveniences ------------------------------------------------------------------------------
+    @property
+    def num_episodes(self) -> int:
+        """Number of episodes (``"episode"`` ids are contiguous from 0)."""
+        return int(self._storage._storage.get(EPISODE).max()) + 1
+
+    def __len__(self) -> int:
+        return len(self._storage)
+
+
+def _vault_factory(dataset_id: str, **kwargs) -> VaultDataset:
+    return VaultDataset(dataset_id, **kwargs)
+
+
+try:
+    register_dataset("vault", _vault_factory)
+except KeyError:  # already registered (module reloaded)
+    pass
