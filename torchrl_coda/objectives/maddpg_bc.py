@@ -58,6 +58,10 @@ class PassThrough(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase, *args, **kwargs) -> TensorDictBase:
         return self.module(tensordict, *args, **kwargs)
 
+    def get_dist(self, tensordict: TensorDictBase, *args, **kwargs):
+        """Delegates to the wrapped ``ProbabilisticActor`` (used by ``IQLLoss``)."""
+        return self.module.get_dist(tensordict, *args, **kwargs)
+
 
 @dataclass(frozen=True)
 class MADDPGBCConfig:
