@@ -4,8 +4,9 @@ Built on TorchRL's :class:`~torchrl.objectives.TD3BCLoss` (twin critics with ``v
 targets ``r + γ (1 - terminated) min_k Q'_k(s', μ'(o'))``, TD0 value estimator). Differences:
 
 - **BRUD actor update** (``update="brud"``, default): per agent *i* the TD3+BC loss
-  ``L_i = -λ Q_1(s, (μ_i(o_i), a_{-i}^D)) + mean_d (μ_i(o_i) - a_i^D)²`` with ``λ = α / mean|Q_1|``
-  (detached, over all spliced copies); ``L = Σ_i mean_B L_i``. ``update="joint"`` keeps TD3BCLoss's own
+  ``L_i = -λ_i Q_1(s, (μ_i(o_i), a_{-i}^D)) + mean_d (μ_i(o_i) - a_i^D)²`` with ``λ_i = α / mean_B|Q_1|``
+  of agent *i*'s own spliced copy (detached), so agent *i*'s loss depends on no teammate's policy;
+  ``L = Σ_i mean_B L_i``. ``update="joint"`` keeps TD3BCLoss's own
   actor loss (all actions from the policy).
 - **Critic-only inputs**: ``TD3BCLoss`` selects ``actor.in_keys`` before calling the critic, which drops
   e.g. ``"state"`` (and ``("next", "state")`` for the target). The actor is wrapped in
@@ -163,9 +164,10 @@ class MADDPGBCLoss(TD3BCLoss):
             td_q.expand(self.num_qvalue_nets, *td_q.batch_size), self._cached_detach_qvalue_network_params
         ).get(self.tensor_keys.state_action_value)
         q1 = q_all[0]  # [N, *B, N_out, 1]
-        lmbd = self.alpha / q1.abs().mean().detach()
+        qc = torch.stack([reduce_copies(q1[i : i + 1], td.batch_dims) for i in range(n)])  # [N, *B]
+        lmbd = self.alpha / qc.abs().flatten(1).mean(1).detach()  # [N]: one λ_i per agent
         bc = (policy_action - data_action).pow(2).mean(-1).sum(-1)  # [*B]: Σ_i mean_d
-        loss = -lmbd * reduce_copies(q1, td.batch_dims) + bc
+        loss = -(lmbd.reshape(n, *([1] * td.batch_dims)) * qc).sum(0) + bc
         metadata = {
             "state_action_value_actor": q1.detach(),
             "bc_loss": bc.mean().detach(),
