@@ -1,0 +1,101 @@
+"""Dataset generator: tiny run writes 4 vaults + cards; same seed => same data; resume == uninterrupted."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip("gymnasium_robotics")
+pytest.importorskip("tensorstore")
+
+from torchrl_coda.data.behaviour import MATD3Config  # noqa: E402
+from torchrl_coda.data.collect import DATASETS, CollectConfig, collect, main  # noqa: E402
+from torchrl_coda.data.vault import episode_returns, load_vault, read_vault  # noqa: E402
+
+torch.set_num_threads(1)
+
+
+def _cfg(out, **kw):
+    base = dict(out=str(out), max_steps=40, total_steps=240, random_steps=80, frames_per_batch=40,
+                eval_every=80, eval_episodes=1, checkpoint_every=120, episodes=2, progress=False,
+                learner=MATD3Config(width=16, batch_size=32))
+    base.update(kw)
+    return CollectConfig(**base)
+
+
+def _leaves(out):
+    return {uid: read_vault(out / "2halfcheetah.vlt", uid) for uid in DATASETS}
+
+
+def _assert_same(a, b):
+    for uid in DATASETS:
+        assert a[uid].keys() == b[uid].keys()
+        for k in a[uid]:
+            np.testing.assert_array_equal(a[uid][k], b[uid][k], err_msg=f"{uid}/{k}")
+
+
+@pytest.fixture(scope="module")
+def run_a(tmp_path_factory):
+    out = tmp_path_factory.mktemp("a")
+    cards = collect(_cfg(out))
+    return out, cards
+
+
+def test_writes_four_vaults_and_cards(run_a):
+    out, cards = run_a
+    vdir = out / "2halfcheetah.vlt"
+    assert set(cards) == set(DATASETS)
+    for uid in DATASETS:
+        card = json.loads((vdir / f"{uid}.json").read_text())
+        td = load_vault(vdir, uid)
+        returns = episode_returns(td).numpy()
+        assert card["transitions"] == td.shape[0]
+        assert card["episodes"] == returns.size
+        np.testing.assert_allclose(returns, card["episode_returns"], rtol=1e-6)
+        np.testing.assert_allclose(card["return_mean"], returns.mean(), rtol=1e-6)
+        assert card["versions"]["mujoco"] and card["versions"]["torchrl"]
+        # episodes end by the time limit only (HalfCheetah), never by termination
+        assert not td["next", "terminated"].any()
+        assert td["agent", "action"].abs().max() <= 1
+    for uid in ("Poor", "Medium", "Good"):
+        card = cards[uid]
+        assert card["episodes"] == 2 and card["transitions"] == 80 and card["noise_sigma"] == 0.2
+        assert (vdir / "policies" / f"{uid}_actor.pt").is_file()
+    assert cards["Replay"]["transitions"] == 240 and cards["Replay"]["episodes"] == 6
+    # Good is the best evaluated snapshot
+    snaps = json.loads((out / "summary.json").read_text())["snapshots"]
+    assert cards["Good"]["snapshot"]["eval_return"] == max(s["eval_return"] for s in snaps)
+    assert [s["step"] for s in snaps] == [0, 80, 160, 240]
+    # no temp files left behind by the atomic writes
+    assert not list(out.rglob("*.tmp*"))
+
+
+def test_same_seed_same_data_and_resume(run_a, tmp_path):
+    out_a, _ = run_a
+    ref = _leaves(out_a)
+
+    out_b = tmp_path / "b"
+    collect(_cfg(out_b))
+    _assert_same(ref, _leaves(out_b))
+
+    out_c = tmp_path / "c"
+    assert collect(_cfg(out_c, stop_after=120)) is None  # interrupted after the first checkpoint
+    assert (out_c / "checkpoint.pt").is_file() and not (out_c / "2halfcheetah.vlt").exists()
+    assert torch.load(out_c / "checkpoint.pt", weights_only=False)["step"] == 120
+    with pytest.raises(ValueError, match="different configuration"):
+        collect(_cfg(out_c, seed=1))
+    collect(_cfg(out_c))  # resume
+    _assert_same(ref, _leaves(out_c))
+
+
+def test_cli_other_seed_differs(run_a, tmp_path):
+    out_a, _ = run_a
+    argv = ["--out", str(tmp_path), "--seed", "3", "--max-steps", "40", "--total-steps", "80",
+            "--random-steps", "40", "--frames-per-batch", "40", "--eval-every", "40", "--eval-episodes", "1",
+            "--checkpoint-every", "80", "--episodes", "1", "--width", "16", "--batch-size", "32",
+            "--no-progress"]
+    assert main(argv) == 0
+    other = read_vault(tmp_path / "2halfcheetah.vlt", "Replay")
+    ref = read_vault(out_a / "2halfcheetah.vlt", "Replay")
+    assert not np.array_equal(other["observations"][:, :40], ref["observations"][:, :40])
