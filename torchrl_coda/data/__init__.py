@@ -7,3 +7,17 @@ from torchrl_coda.data.polynomial import (  # noqa: E402
     transitions_from_actions,
     uniform_batch_sampler,
 )
+from torchrl_coda.data.vault import (  # noqa: E402
+    EPISODE,
+    NEXT_MISSING,
+    VaultFields,
+    check_vault_specs,
+    episode_returns,
+    list_vault_uids,
+    load_vault,
+    read_vault,
+    transitions_to_leaves,
+    vault_to_transitions,
+    write_vault,
+)
+from torchrl_coda.data.datasets import VaultDataset, VaultDatasetConfig  # noqa: E402

@@ -250,7 +250,8 @@ def _train(cfg: CollectConfig, state: dict | None, ckpt: Path, log) -> dict | No
         seg = min(cfg.checkpoint_every, cfg.total_steps - state["step"])
         env = _env(cfg, seed=cfg.seed, episode=state["episode_seed"])
         collector = Collector(env, learner.policy(), frames_per_batch=cfg.frames_per_batch, total_frames=seg,
-                              init_random_frames=max(0, cfg.random_steps - state["step"]))
+                              init_random_frames=max(0, cfg.random_steps - state["step"]),
+                              auto_register_policy_transforms=False)  # feed-forward policy: no InitTracker
         last = None
         for batch in collector:
             last = batch = MATD3.prepare(batch.exclude(*_DROP))

@@ -15,3 +15,10 @@ from torchrl_coda.envs.polynomial_theory import (  # noqa: E402
     brud_gradient,
     joint_gradient,
 )
+from torchrl_coda.envs.mamujoco import (  # noqa: E402
+    SCENARIOS,
+    ConsistentInfoWrapper,
+    EpisodeSeedWrapper,
+    MaMuJoCoConfig,
+    make_mamujoco_env,
+)
