@@ -17,6 +17,7 @@ Registered with TorchRL as ``load_dataset("vault:<vault_dir>", uid="Replay", bat
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -139,8 +140,6 @@ class VaultDataset(BaseDatasetExperienceReplay):
     # --- BaseDatasetExperienceReplay contract --------------------------------------------------------
     @property
     def data_path_root(self) -> Path:
-        import hashlib
-
         digest = hashlib.sha1(str(self.uid_dir.resolve()).encode()).hexdigest()[:10]
         return Path(self.root) / f"{self.uid_dir.parent.name}-{digest}"
 

@@ -48,8 +48,11 @@ class CDFNormalizer(nn.Module):
             raise ValueError(f"num_knots must be >= 2, got {num_knots}")
         self.num_knots = num_knots
         self.channel_dim = channel_dim
-        self.register_buffer("knots", torch.zeros(num_channels, num_knots))
-        self.register_buffer("levels", torch.linspace(0.25, 0.75, num_knots).expand(num_channels, -1).clone())
+        self.register_buffer("knots", torch.zeros(num_channels, num_knots, dtype=torch.float64))
+        self.register_buffer(
+            "levels",
+            torch.linspace(0.25, 0.75, num_knots, dtype=torch.float64).expand(num_channels, -1).clone(),
+        )
         self.register_buffer("fitted", torch.tensor(False))
 
     @property
@@ -125,9 +128,10 @@ class CDFNormalizer(nn.Module):
         return self._from_rows(_interp(rows, levels, knots, True), info)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Normalise: ``z = logit(F(x))``."""
-        return torch.logit(self.cdf(x))
+        """Normalise: ``z = logit(F(x))`` (computed in float64, returned in ``x``'s dtype)."""
+        return torch.logit(self.cdf(x.double())).to(x.dtype)
 
     def inverse(self, z: torch.Tensor) -> torch.Tensor:
-        """Denormalise: ``x = F^{-1}(sigmoid(z))``."""
-        return self.inverse_cdf(torch.sigmoid(z))
+        """Denormalise: ``x = F^{-1}(sigmoid(z))`` (float64 inside, so the data's bounds are hit
+        exactly; returned in ``z``'s dtype)."""
+        return self.inverse_cdf(torch.sigmoid(z.double())).to(z.dtype)

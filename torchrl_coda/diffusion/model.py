@@ -169,9 +169,10 @@ class TrajectoryDiffusion(torch.nn.Module):
                   keys: TransitionKeys | None = None, **bounds) -> "TrajectoryDiffusion":
         """A model whose layout and normaliser come from offline transitions (flat ``[T]``)."""
         td = _flat_transitions(data)
-        if td.batch_dims == 2:
-            td = td.reshape(-1)
-        layout = TrajectoryLayout.from_tensordict(td, keys, **bounds)
+        if td.batch_size.numel() == 0:
+            raise ValueError("the dataset is empty (no transitions)")
+        flat = td.reshape(-1) if td.batch_dims == 2 else td
+        layout = TrajectoryLayout.from_tensordict(flat, keys, **bounds)
         model = cls(layout, config)
         model.prepare_data(td)
         return model
@@ -200,9 +201,9 @@ class TrajectoryDiffusion(torch.nn.Module):
         """
         td = _flat_transitions(data)
         h = self.config.horizon
+        if td.batch_size.numel() == 0:
+            raise ValueError("the dataset is empty (no transitions)")
         self.layout.check(td)
-        if td.numel() == 0:
-            raise ValueError("the dataset is empty")
         _validate_values(td, self.layout)
         if td.batch_dims == 2:
             if td.shape[1] != h:

@@ -1,0 +1,96 @@
+"""CDF + logit normaliser (DESIGN §4)."""
+
+import math
+
+import pytest
+import torch
+
+from torchrl_coda.data.normalization import CDFNormalizer
+
+
+@pytest.fixture
+def data(generator):
+    t = 20_000
+    return torch.stack(
+        [
+            torch.rand(t, generator=generator) * 2 - 1,  # action-like, bounded
+            (torch.rand(t, generator=generator) < 0.1).float(),  # done flag
+            torch.randn(t, generator=generator).exp() * 3,  # skewed
+            torch.full((t,), 2.5),  # constant channel
+            torch.randint(-1, 2, (t,), generator=generator).float(),  # heavy ties incl. bounds
+        ],
+        dim=1,
+    )
+
+
+def test_round_trip_bounds_and_finiteness(data):
+    n = CDFNormalizer(5, channel_dim=-1).fit(data)
+    z = n(data)
+    assert torch.isfinite(z).all()
+    back = n.inverse(z)
+    span = data.max(0).values - data.min(0).values
+    err = (back - data).abs().max(0).values
+    assert bool((err <= 1e-4 * span.clamp_min(1) + 1e-6).all()), err
+    # the data's min and max map to finite values and back exactly onto the bounds
+    ext = torch.stack([data.min(0).values, data.max(0).values])
+    assert torch.isfinite(n(ext)).all()
+    assert torch.allclose(n.inverse(n(ext)), ext, atol=1e-5)
+    # any latent, however extreme, lands inside [min, max] of the data
+    wild = torch.tensor([[-1e4] * 5, [1e4] * 5, [float("inf")] * 5, [-float("inf")] * 5])
+    x = n.inverse(wild)
+    assert bool((x >= data.min(0).values).all()) and bool((x <= data.max(0).values).all())
+    assert x[1, 0] <= 1.0 and x[0, 0] >= -1.0
+
+
+def test_uniformisation_gives_logistic_scale(data):
+    n = CDFNormalizer(5, channel_dim=-1).fit(data)
+    z = n(data)
+    # logit of a uniform variable has std pi / sqrt(3) (DESIGN §4), for continuous channels
+    for c in (0, 2):
+        assert z[:, c].std().item() == pytest.approx(math.pi / math.sqrt(3), rel=0.03)
+        assert z[:, c].mean().item() == pytest.approx(0.0, abs=0.05)
+    assert z[:, 3].std().item() < 1e-6
+
+
+def test_ties_map_to_step_middle_and_threshold(data):
+    n = CDFNormalizer(5, channel_dim=-1).fit(data)
+    u = n.cdf(torch.tensor([[0.0, 0.0, 1.0, 2.5, 0.0], [0.0, 1.0, 1.0, 2.5, 0.0]]))
+    p_zero = (data[:, 1] == 0).float().mean().item()
+    assert u[0, 1].item() == pytest.approx(p_zero / 2, abs=0.01)
+    assert u[1, 1].item() == pytest.approx((1 + p_zero) / 2, abs=0.01)
+    flags = n.inverse(n(data))[:, 1]
+    assert torch.equal(flags > 0.5, data[:, 1] > 0.5)
+
+
+def test_inverse_is_differentiable(data):
+    n = CDFNormalizer(5, channel_dim=-1).fit(data)
+    z = torch.randn(64, 5, requires_grad=True)
+    n.inverse(z)[:, 0].sum().backward()
+    g = z.grad[:, 0]
+    assert torch.isfinite(g).all() and bool((g > 0).all())  # monotone, nonzero slope
+    assert z.grad[:, 3].abs().max() == 0  # constant channel has no slope
+
+
+def test_channel_dim_for_trajectories(data):
+    n = CDFNormalizer(5).fit(data)  # channel_dim=-2: [B, C, H]
+    x = data[:300].reshape(100, 3, 5).transpose(1, 2)
+    assert torch.allclose(n(x), n.__class__(5, channel_dim=-1).fit(data)(data[:300]).reshape(100, 3, 5).transpose(1, 2))
+
+
+def test_state_dict_round_trip(data):
+    n = CDFNormalizer(5, channel_dim=-1).fit(data)
+    m = CDFNormalizer(5, channel_dim=-1)
+    m.load_state_dict(n.state_dict())
+    assert torch.equal(m(data[:10]), n(data[:10]))
+
+
+def test_errors():
+    n = CDFNormalizer(2, channel_dim=-1)
+    with pytest.raises(RuntimeError, match="not fitted"):
+        n(torch.zeros(3, 2))
+    with pytest.raises(ValueError, match="empty"):
+        n.fit(torch.zeros(0, 2))
+    with pytest.raises(ValueError, match=r"non-finite values in channels \[1\]"):
+        n.fit(torch.tensor([[0.0, float("nan")], [1.0, 2.0]]))
+    with pytest.raises(ValueError, match=r"\[T, 2\]"):
+        n.fit(torch.zeros(4, 3))
