@@ -19,7 +19,7 @@ def test_zero_initialised_output_and_condition_effect(generator):
     net = TemporalUNet1D(4, 6, cond_dim=2)
     x = torch.randn(5, 4, 6, generator=generator)
     assert net(x, torch.zeros(5)).abs().max() == 0  # EDM starts as the identity skip
-    torch.nn.init.normal_(net.out.weight)
+    torch.nn.init.normal_(net.out.linear.weight)
     y = torch.randn(5, 2, generator=generator)
     a = net(x, torch.zeros(5), y, torch.ones(5, dtype=torch.bool))
     b = net(x, torch.zeros(5), y, torch.zeros(5, dtype=torch.bool))
@@ -30,7 +30,7 @@ def test_zero_initialised_output_and_condition_effect(generator):
 
 def test_temporal_mixing_and_errors():
     net = TemporalUNet1D(3, 8)
-    torch.nn.init.normal_(net.out.weight)
+    torch.nn.init.normal_(net.out.linear.weight)
     x = torch.zeros(1, 3, 8, requires_grad=True)
     net(x, torch.zeros(1))[0, :, 0].sum().backward()
     assert x.grad[0, :, 1:].abs().sum() > 0  # output at t=0 sees later steps
