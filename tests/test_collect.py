@@ -99,3 +99,19 @@ def test_cli_other_seed_differs(run_a, tmp_path):
     other = read_vault(tmp_path / "2halfcheetah.vlt", "Replay")
     ref = read_vault(out_a / "2halfcheetah.vlt", "Replay")
     assert not np.array_equal(other["observations"][:, :40], ref["observations"][:, :40])
+
+
+def test_snapshot_selection_rule():
+    from torchrl_coda.data.collect import select_snapshots
+
+    snaps = [{"step": s, "eval_return": r} for s, r in
+             [(0, 0.0), (10, -50.0), (20, 120.0), (30, 330.0), (40, 1000.0), (50, 700.0)]]
+    cfg = CollectConfig(out="unused", frames_per_batch=10, total_steps=50, eval_every=10, checkpoint_every=10,
+                        poor_fraction=0.1, medium_fraction=0.3)
+    pick = select_snapshots(cfg, snaps)
+    # targets from the untrained (step 0) return to the best: 100 and 300
+    assert (pick["Poor"]["step"], pick["Medium"]["step"], pick["Good"]["step"]) == (20, 30, 40)
+    absolute = CollectConfig(out="unused", frames_per_batch=10, total_steps=50, eval_every=10,
+                             checkpoint_every=10, poor_target=-40.0, medium_target=650.0)
+    pick = select_snapshots(absolute, snaps)
+    assert (pick["Poor"]["step"], pick["Medium"]["step"]) == (10, 50)

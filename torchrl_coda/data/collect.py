@@ -11,7 +11,7 @@ Recipe (as in ``shared/datasets/README.md``, scaled by the config):
    and the actors are kept as a snapshot with that return.
 2. **Snapshots.** Good = the best snapshot; Poor / Medium = the snapshot whose eval return is closest to
    a target, either absolute (``poor_target`` / ``medium_target``) or the fraction ``poor_fraction`` /
-   ``medium_fraction`` of the way from the worst to the best eval return.
+   ``medium_fraction`` of the way from the untrained actors' (step 0) to the best eval return.
 3. **Datasets.** Poor/Medium/Good: ``episodes`` full episodes of the snapshot with noise
    ``N(0, noise_sigma²)`` clipped to [-1, 1] (the stored actions are the executed ones); Replay: every
    ``replay_every``-th episode of the training buffer. Each is written with ``write_vault`` as
@@ -80,7 +80,8 @@ class CollectConfig:
         noise_sigma: dataset action noise σ.
         replay_every: keep every k-th training episode (the last of each block of k) in Replay.
         poor_target, medium_target: absolute eval-return targets (override the fractions).
-        poor_fraction, medium_fraction: targets as a fraction between the worst and best eval return.
+        poor_fraction, medium_fraction: targets as a fraction of the way from the step-0 (untrained) to the
+            best eval return.
         stop_after: stop after the checkpoint at this step (simulates an interruption; ``None``: no).
         progress: show a tqdm bar.
         learner: MATD3 hyper-parameters.
@@ -211,7 +212,7 @@ def _pick(snapshots: list[dict], target: float) -> dict:
 def select_snapshots(cfg: CollectConfig, snapshots: list[dict]) -> dict[str, dict]:
     """Poor/Medium/Good snapshots from the evaluated ones (rules in the module docstring)."""
     best = max(snapshots, key=lambda s: (s["eval_return"], s["step"]))
-    lo = min(s["eval_return"] for s in snapshots)
+    lo = snapshots[0]["eval_return"]  # the untrained actors (step 0)
     span = best["eval_return"] - lo
     poor = cfg.poor_target if cfg.poor_target is not None else lo + cfg.poor_fraction * span
     medium = cfg.medium_target if cfg.medium_target is not None else lo + cfg.medium_fraction * span
