@@ -71,22 +71,32 @@ def test_writes_four_vaults_and_cards(run_a):
     assert not list(out.rglob("*.tmp*"))
 
 
-def test_same_seed_same_data_and_resume(run_a, tmp_path):
-    out_a, _ = run_a
-    ref = _leaves(out_a)
-
+def test_same_seed_same_data(run_a, tmp_path):
     out_b = tmp_path / "b"
     collect(_cfg(out_b))
-    _assert_same(ref, _leaves(out_b))
+    _assert_same(_leaves(run_a[0]), _leaves(out_b))
 
-    out_c = tmp_path / "c"
-    assert collect(_cfg(out_c, stop_after=120)) is None  # interrupted after the first checkpoint
-    assert (out_c / "checkpoint.pt").is_file() and not (out_c / "2halfcheetah.vlt").exists()
-    assert torch.load(out_c / "checkpoint.pt", weights_only=False)["step"] == 120
+
+def test_resume_equals_uninterrupted_run(tmp_path):
+    # 50-step episodes, 120-step segments: episodes running at a segment end are cut (truncated) there
+    cfg = dict(max_steps=50, frames_per_batch=40)
+    out_ref = tmp_path / "ref"
+    collect(_cfg(out_ref, **cfg))
+    ref = _leaves(out_ref)
+    td = load_vault(out_ref / "2halfcheetah.vlt", "Replay")
+    lengths = torch.bincount(td["episode"].squeeze(-1)).tolist()
+    assert lengths == [50, 50, 20, 50, 50, 20]
+    assert torch.equal(td["next", "truncated"].squeeze(-1).nonzero().squeeze(-1),
+                       torch.tensor([49, 99, 119, 169, 219, 239]))
+
+    out = tmp_path / "resumed"
+    assert collect(_cfg(out, stop_after=120, **cfg)) is None  # interrupted after the first checkpoint
+    assert (out / "checkpoint.pt").is_file() and not (out / "2halfcheetah.vlt").exists()
+    assert torch.load(out / "checkpoint.pt", weights_only=False)["step"] == 120
     with pytest.raises(ValueError, match="different configuration"):
-        collect(_cfg(out_c, seed=1))
-    collect(_cfg(out_c))  # resume
-    _assert_same(ref, _leaves(out_c))
+        collect(_cfg(out, seed=1, **cfg))
+    collect(_cfg(out, **cfg))  # resume
+    _assert_same(ref, _leaves(out))
 
 
 def test_cli_other_seed_differs(run_a, tmp_path):

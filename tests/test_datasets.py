@@ -10,7 +10,7 @@ pytest.importorskip("tensorstore")
 
 from torchrl.data.datasets import BaseDatasetExperienceReplay, load_dataset  # noqa: E402
 
-from torchrl_coda.data.datasets import MARKER, VaultDataset  # noqa: E402
+from torchrl_coda.data.datasets import MARKER, VaultDataset, VaultDatasetConfig  # noqa: E402
 from torchrl_coda.data.vault import write_vault  # noqa: E402
 
 torch.set_num_threads(1)
@@ -59,7 +59,8 @@ def test_transitions(tmp_path):
 def test_windows_never_cross_episode_ends(tmp_path):
     _toy_vault(tmp_path / "v.vlt")
     h = 4
-    data = VaultDataset(tmp_path / "v.vlt", "toy", batch_size=64, slice_len=h, root=tmp_path / "cache")
+    cfg = VaultDatasetConfig(batch_size=64, slice_len=h, root=str(tmp_path / "cache"))
+    data = VaultDataset.from_config(tmp_path / "v.vlt", "toy", cfg)
     torch.manual_seed(0)
     seen_ends = 0
     for _ in range(20):

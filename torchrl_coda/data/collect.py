@@ -399,7 +399,7 @@ def _parse(argv=None) -> tuple[CollectConfig, bool, int]:
     for f in dataclasses.fields(CollectConfig):
         if f.name in ("learner", "progress"):
             continue
-        default = getattr(d, f.name)
+        default = None if f.name == "vault_name" else getattr(d, f.name)  # derived from the scenario
         typ = {int: int, float: float, str: str}.get(type(default), float if "target" in f.name else int)
         if f.name == "vault_name":
             typ = str

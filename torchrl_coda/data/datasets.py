@@ -25,7 +25,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import torch
 from tensordict import TensorDict
 from torchrl.data import SliceSampler
 from torchrl.data.datasets import register_dataset
@@ -136,6 +135,13 @@ class VaultDataset(BaseDatasetExperienceReplay):
             transform=transform,
             **kwargs,
         )
+
+    @classmethod
+    def from_config(cls, vault_dir: str | os.PathLike, uid: str | None, config: VaultDatasetConfig,
+                    **kwargs) -> VaultDataset:
+        """Builds the dataset from a ``VaultDatasetConfig`` (extra ``kwargs`` as in ``__init__``)."""
+        return cls(vault_dir, uid, batch_size=config.batch_size, slice_len=config.slice_len,
+                   root=config.root, **kwargs)
 
     # --- BaseDatasetExperienceReplay contract --------------------------------------------------------
     @property
