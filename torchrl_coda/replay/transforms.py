@@ -1,0 +1,183 @@
+"""``CODATransform``: drop CODA into an existing TorchRL replay buffer (paper Algorithm 2, "replay mix").
+
+Appended to a ``ReplayBuffer`` / ``TensorDictReplayBuffer`` holding offline data, it replaces a
+fraction ``ratio`` (alpha) of every sampled batch with synthetic transitions drawn from a pool
+that is regenerated for the *live* policy every ``refresh_every`` samples::
+
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(n), batch_size=256)
+    rb.extend(offline_data)
+    rb.append_transform(CODATransform(model, actor, ratio=0.5, refresh_every=1000))
+    batch = rb.sample()          # same keys and batch size; batch["synthetic"] marks the new rows
+
+Batches of transitions ``[B]`` get synthetic transitions; batches of windows ``[B, L]`` (e.g.
+from ``SliceSampler``) get synthetic windows (``L <= H - 1``, H the model horizon, so every
+synthetic step has a known successor). Keys of the batch that the model does not generate are
+zero-filled on synthetic rows, and ``"index"`` is -1 there (not a storage slot: filter
+``~batch["synthetic"]`` before updating priorities). The model and the policy are held as
+plain references, so ``append_transform`` neither puts the policy in eval mode nor saves either
+in the buffer's ``state_dict`` (which holds the pool and the counters instead).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs.transforms import Transform
+
+from torchrl_coda.data.keys import SYNTHETIC
+from torchrl_coda.diffusion.guidance import PolicyGuidance
+from torchrl_coda.diffusion.model import TrajectoryDiffusion
+from torchrl_coda.replay.synthetic import SyntheticConfig, SyntheticSource, valid_transitions
+
+
+class CODATransform(Transform):
+    """Replay-buffer transform mixing policy-tilted synthetic data into sampled batches.
+
+    Args:
+        model: trained :class:`TrajectoryDiffusion` (or pass ``source=``).
+        policy: the live actor for policy guidance (``None``: no policy guidance).
+        ratio: fraction alpha of each batch replaced by synthetic rows, in ``[0, 1]``.
+        refresh_every: regenerate the pool every this many ``sample()`` calls (paper: every
+            4 epochs; PGD: every 10k updates). The first sample always generates.
+        guidance_scale: lambda of :class:`PolicyGuidance`.
+        schedule: guidance schedule name (``"cosine"``).
+        condition: ``() -> y`` for a CFG model instead of policy guidance.
+        num_trajectories: trajectories generated per refresh.
+        cfg_scale: CFG weight when ``condition`` is given.
+        source: a ready :class:`SyntheticSource` (replaces the arguments above).
+        generator: randomness of the row choice and of the sampler.
+    """
+
+    def __init__(
+        self,
+        model: TrajectoryDiffusion | None = None,
+        policy=None,
+        *,
+        ratio: float = 0.5,
+        refresh_every: int = 1000,
+        guidance_scale: float = 1.0,
+        schedule: str = "cosine",
+        condition: Callable[[], torch.Tensor] | None = None,
+        num_trajectories: int = 1000,
+        cfg_scale: float = 1.0,
+        source: SyntheticSource | None = None,
+        generator: torch.Generator | None = None,
+    ):
+        super().__init__(in_keys=[], out_keys=[SYNTHETIC])
+        if not 0.0 <= float(ratio) <= 1.0:
+            raise ValueError(f"CODATransform ratio must be in [0, 1], got {ratio}")
+        if refresh_every < 1:
+            raise ValueError(f"CODATransform refresh_every must be >= 1, got {refresh_every}")
+        if source is None:
+            if model is None:
+                raise ValueError("CODATransform needs a model (or a SyntheticSource via source=)")
+            guidance = PolicyGuidance(policy, guidance_scale, schedule=schedule) if policy is not None else None
+            source = SyntheticSource(
+                model,
+                guidance=guidance,
+                condition=condition,
+                config=SyntheticConfig(num_trajectories=num_trajectories, cfg_scale=cfg_scale),
+                generator=generator,
+            )
+        # plain attributes, not submodules: eval()/state_dict() of the buffer must not reach them
+        self.__dict__["source"] = source
+        self.ratio = float(ratio)
+        self.refresh_every = int(refresh_every)
+        self.generator = generator
+        self.num_samples = 0
+        self.num_refreshes = 0
+        self._windows: TensorDictBase | None = None
+        self._transitions: TensorDictBase | None = None
+
+    @property
+    def policy(self):
+        return self.source.policy
+
+    # -------------------------------------------------------------- pool
+    def refresh(self) -> None:
+        """Regenerate the synthetic pool for the current policy now."""
+        self._windows = self.source.generate_windows()
+        self._transitions = valid_transitions(self._windows)
+        self.num_refreshes += 1
+
+    def _pool_for(self, batch: TensorDictBase) -> TensorDictBase:
+        if batch.batch_dims == 1:
+            return self._transitions
+        if batch.batch_dims == 2:
+            length, horizon = batch.shape[1], self._windows.shape[1]
+            if length > horizon - 1:
+                raise ValueError(
+                    f"batches of windows of length {length} need a model horizon of at least "
+                    f"{length + 1} (each synthetic step needs its successor); the model has H = {horizon}"
+                )
+            return self._windows[:, :length].exclude("mask")
+        raise ValueError(f"CODATransform expects batches [B] or [B, L], got {list(batch.batch_size)}")
+
+    # -------------------------------------------------------------- transform API
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """On ``sample()``: replace ``round(ratio * B)`` random rows by synthetic rows."""
+        if self.num_samples % self.refresh_every == 0 or self._windows is None:
+            self.refresh()
+        self.num_samples += 1
+        b = tensordict.shape[0]
+        k = int(round(self.ratio * b))
+        out = tensordict.clone()
+        flag_shape = (*out.batch_size, 1)
+        if SYNTHETIC not in out.keys():
+            out.set(SYNTHETIC, torch.zeros(flag_shape, dtype=torch.bool, device=out.device))
+        if k == 0:
+            return out
+        pool = self._pool_for(tensordict)
+        if pool.shape[0] == 0:
+            raise RuntimeError("the synthetic pool has no valid transitions; generate longer windows")
+        dev = out.device if out.device is not None else tensordict.get(SYNTHETIC, pool).device
+        pos = torch.randperm(b, generator=self.generator)[:k]
+        pick = torch.randint(pool.shape[0], (k,), generator=self.generator)
+        rows = pool[pick]
+        if dev is not None:
+            rows = rows.to(dev)
+        fill = out[pos].clone()
+        for key in fill.keys(True, True):
+            if key in rows.keys(True, True):
+                fill.set_(key, rows.get(key).to(fill.get(key).dtype).expand_as(fill.get(key)))
+            elif key == "index" or (isinstance(key, tuple) and key[-1] == "index"):
+                fill.get(key).fill_(-1)
+            else:
+                fill.get(key).zero_()
+        fill.get(SYNTHETIC).fill_(True)
+        out[pos] = fill
+        return out
+
+    def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """On ``extend()``: offline data are stored as they are."""
+        return tensordict
+
+    def _apply_transform(self, obs):  # pragma: no cover - the transform works on whole batches
+        raise RuntimeError("CODATransform transforms whole batches (forward), not single keys")
+
+    def transform_observation_spec(self, observation_spec):
+        return observation_spec
+
+    # -------------------------------------------------------------- checkpoints
+    def get_extra_state(self) -> dict:
+        return {
+            "num_samples": self.num_samples,
+            "num_refreshes": self.num_refreshes,
+            "windows": self._windows,
+            "generator": None if self.generator is None else self.generator.get_state(),
+        }
+
+    def set_extra_state(self, state: dict) -> None:
+        self.num_samples = int(state["num_samples"])
+        self.num_refreshes = int(state["num_refreshes"])
+        self._windows = state["windows"]
+        self._transitions = None if self._windows is None else valid_transitions(self._windows)
+        if state.get("generator") is not None and self.generator is not None:
+            self.generator.set_state(state["generator"])
+
+    def __repr__(self) -> str:
+        return (f"{type(self).__name__}(ratio={self.ratio}, refresh_every={self.refresh_every}, "
+                f"guidance={self.source.guidance!r}, conditional={self.source.condition is not None})")
