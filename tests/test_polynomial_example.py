@@ -1,0 +1,88 @@
+"""examples/polynomial_games.py end to end (issue: polynomial games, paper Fig. 1-2)."""
+
+import importlib
+import json
+import math
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from torchrl_coda import TrajectoryDiffusion
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def load_example():
+    # importable by name, so that the example's worker processes (spawned) find it too
+    if str(REPO / "examples") not in sys.path:
+        sys.path.insert(0, str(REPO / "examples"))
+    return importlib.import_module("polynomial_games")
+
+
+def test_quick_run_writes_results_and_plots(tmp_path):
+    ex = load_example()
+    report = ex.main(ex.Config(quick=True, workers=1, out=str(tmp_path)))
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert set(res["games"]) == {"multiplication", "twin_peaks"}
+    for game in res["games"].values():
+        assert set(game["methods"]) == set(ex.METHODS)
+        for m in game["methods"].values():
+            assert len(m["final_return"]) == 1 and math.isfinite(m["final_return"][0])
+        assert "analytic" in game["methods"]["none"]["seeds"][0]
+    for png in report["plots"]:
+        assert Path(png).stat().st_size > 10_000
+
+
+def test_cli_rejects_unknown_flags_and_methods():
+    ex = load_example()
+    with pytest.raises(SystemExit):
+        ex.parse_args(["--learner-stepz", "3"])
+    with pytest.raises(ValueError, match="unknown methods"):
+        ex.Config(methods=("coda",))
+
+
+@pytest.fixture(scope="module")
+def figure_run(tmp_path_factory):
+    """The figure run at 2 seeds (the README's full run uses 3)."""
+    ex = load_example()
+    out = tmp_path_factory.mktemp("poly")
+    ex.main(ex.Config(seeds=2, out=str(out)))
+    return json.loads((out / "results.json").read_text()), out
+
+
+def test_coda_reaches_the_optimum_in_every_seed(figure_run):
+    res, _ = figure_run
+    mult, twin = res["games"]["multiplication"], res["games"]["twin_peaks"]
+    for method in ("coda_cfg", "coda_guidance"):
+        assert min(mult["methods"][method]["final_return"]) >= 0.95
+        assert min(twin["methods"][method]["final_return"]) >= 0.55
+
+
+def test_baselines_stop_where_brud_theory_says(figure_run):
+    res, _ = figure_run
+    twin = res["games"]["twin_peaks"]
+    # centred dataset => the analytic BRUD fixed point is (0, 0) up to sampling error
+    assert max(abs(v) for v in twin["dataset"]["analytic"]["fixed_point"]) < 0.02
+    for method in ("none", "unconditional"):
+        for s in twin["methods"][method]["seeds"]:
+            assert s["distance_to_fixed_point"] < 0.02, (method, s["reached_theta"], s["analytic"])
+            assert s["final_return"] < 0.1  # far from the optimum 9/16
+    mult = res["games"]["multiplication"]
+    for s in mult["methods"]["none"]["seeds"]:
+        # the non-augmented learner's mean update is the constant field (mean a_y, mean a_x)
+        est = torch.tensor(s["measured_field"])
+        ref = torch.tensor(s["analytic"]["constant_field"])
+        assert torch.allclose(est, ref, atol=1e-4)
+        assert s["final_return"] < 0.0  # it stays near the start (-0.64, 0.65)
+
+
+def test_cfg_samples_concentrate_near_the_given_theta(figure_run):
+    _, out = figure_run
+    model = TrajectoryDiffusion.load(out / "models" / "twin_peaks_action.pt")
+    for theta in ([0.3, -0.4], [-0.6, -0.6]):
+        s = model.sample(1000, cond=torch.tensor(theta), generator=torch.Generator().manual_seed(0))
+        a = s["agent", "action"][:, 0, :, 0]
+        assert torch.allclose(a.mean(0), torch.tensor(theta), atol=0.08), (theta, a.mean(0))
+        assert bool((a.std(0) < 0.2).all())
