@@ -10,6 +10,7 @@ The main objects::
 
 __version__ = "0.1.0.dev0"
 
+from torchrl_coda.collectors.coda import CODACollector, CODACollectorConfig  # noqa: E402
 from torchrl_coda.data.normalization import CDFNormalizer  # noqa: E402
 from torchrl_coda.data.trajectories import TrajectoryLayout  # noqa: E402
 from torchrl_coda.diffusion.guidance import CFGDenoiser, PolicyGuidance, guidance_schedule  # noqa: E402
@@ -20,6 +21,8 @@ from torchrl_coda.replay.transforms import CODATransform  # noqa: E402
 __all__ = [
     "CDFNormalizer",
     "CFGDenoiser",
+    "CODACollector",
+    "CODACollectorConfig",
     "CODATransform",
     "DiffusionConfig",
     "PolicyGuidance",

@@ -114,3 +114,40 @@ class SyntheticSource:
     def generate(self, n: int | None = None) -> TensorDictBase:
         """Synthetic transitions ``[M]`` for the current policy (valid rows of ``n`` windows)."""
         return valid_transitions(self.generate_windows(n))
+
+
+def _is_index(key) -> bool:
+    return key == "index" or (isinstance(key, tuple) and key[-1] == "index")
+
+
+def conform_to(rows: TensorDictBase, like: TensorDictBase) -> TensorDictBase:
+    """Give synthetic ``rows`` exactly the keys, nesting and dtypes of a template batch.
+
+    Keys of ``like`` that ``rows`` has are copied (cast to the template's dtype and
+    broadcast to its per-row shape); keys the model does not generate are zero-filled,
+    except ``"index"`` keys, set to -1 (no storage slot); keys of ``rows`` absent from
+    ``like`` are dropped. Used where synthetic rows meet real ones in one batch
+    (``torch.cat`` needs equal keys).
+
+    Args:
+        rows: synthetic rows, batch ``[*R]`` (e.g. ``[M]`` transitions or ``[n, H]`` windows).
+        like: a non-empty template batch ``[*B]`` (e.g. one offline sample).
+
+    Returns:
+        A new TensorDict of batch ``[*R]`` with ``like``'s structure.
+    """
+    if like.numel() == 0:
+        raise ValueError("the template batch (like=) is empty")
+    out = like.reshape(-1)[0].expand(*rows.batch_size).clone()
+    have = set(rows.keys(True, True))
+    for key in out.keys(True, True):
+        dst = out.get(key)
+        if key in have:
+            dst.copy_(rows.get(key).to(dst.dtype).expand_as(dst))
+        elif _is_index(key):
+            dst.fill_(-1)
+        else:
+            dst.zero_()
+    if rows.batch_dims and rows.names[-1] == "time":
+        out.refine_names(*rows.names)
+    return out

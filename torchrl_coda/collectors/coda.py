@@ -1,0 +1,308 @@
+"""``CODACollector``: a TorchRL collector of policy-guided synthetic data (paper Algorithm 2).
+
+Where TorchRL's ``Collector`` steps an environment with the live policy, ``CODACollector``
+samples the diffusion model *toward* the live policy (CODA's on-policy synthetic data) through
+the same :class:`~torchrl_coda.replay.synthetic.SyntheticSource` routine that
+:class:`~torchrl_coda.replay.transforms.CODATransform` uses::
+
+    collector = CODACollector(model, actor, frames_per_batch=2000, total_frames=200_000,
+                              guidance_scale=0.6)
+    for windows in collector:                  # [n, H] synthetic windows, n = ceil(2000 / H)
+        ...                                    # train on them (or write them to a buffer)
+        collector.update_policy_weights_()     # no-op: the collector holds the live actor
+
+Layout of a batch (no ``replay_buffer``): ``[n, H]`` windows (dim names ``[None, "time"]``)
+in TorchRL's transition layout (DESIGN §3), with ``"synthetic"`` True, ``"mask"`` ``[n, H, 1]``
+(False at the last step, whose successor is unknown) and ``("collector", "traj_ids")``
+``[n, H]`` (one id per window, unique over the collector's life).
+
+With ``replay_buffer``: each batch's *valid flat transitions* (``valid_transitions``: the
+steps whose successor is known, or that terminate; ``"mask"`` dropped) are written with
+``replay_buffer.extend`` and the iterator yields ``None``, like the stock ``Collector``.
+Windows stay recoverable from the buffer with ``SliceSampler(traj_key=("collector",
+"traj_ids"))``. With a :class:`torchrl.data.OfflineToOnlineReplayBuffer` the synthetic
+transitions go to its online part and are mixed with the offline data at its
+``offline_fraction``; its ``sample`` concatenates both parts, so the synthetic rows are given
+exactly the keys of one offline sample (``like``; see :func:`conform_to`).
+
+Frames: the counter advances by ``frames_per_batch`` per batch (so ``len(collector) ==
+ceil(total_frames / frames_per_batch)``, as for the stock collector); a batch holds
+``n * H >= frames_per_batch`` window steps (``collector.frames_per_batch``), of which about
+``n * (H - 1)`` are valid transitions (counted in ``collector.num_transitions``).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import OrderedDict
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torch import nn
+from torchrl.collectors import BaseCollector
+
+from torchrl_coda.diffusion.guidance import PolicyGuidance
+from torchrl_coda.diffusion.model import TrajectoryDiffusion
+from torchrl_coda.replay.synthetic import SyntheticConfig, SyntheticSource, conform_to, valid_transitions
+
+TRAJ_IDS = ("collector", "traj_ids")
+
+
+@dataclass
+class CODACollectorConfig:
+    """Sizes of a :class:`CODACollector`.
+
+    Attributes:
+        frames_per_batch: requested transitions per batch; a batch has
+            ``ceil(frames_per_batch / H)`` windows of ``H`` steps.
+        total_frames: stop after this many frames (``-1``: never stop).
+        guidance_scale: lambda of :class:`PolicyGuidance` (paper: 0.6 to 1.0 on MaMuJoCo).
+        schedule: guidance schedule name (default ``"cosine"``, see ``guidance_schedule``).
+        cfg_scale: CFG weight ``w`` when a ``condition`` is used (paper: 1.0).
+    """
+
+    frames_per_batch: int
+    total_frames: int = -1
+    guidance_scale: float = 1.0
+    schedule: str = "cosine"
+    cfg_scale: float = 1.0
+
+    def __post_init__(self):
+        if self.frames_per_batch < 1:
+            raise ValueError(f"frames_per_batch must be >= 1, got {self.frames_per_batch}")
+        if self.total_frames == 0 or self.total_frames < -1:
+            raise ValueError(f"total_frames must be > 0 or -1 (endless), got {self.total_frames}")
+
+
+class CODACollector(BaseCollector):
+    """Collector of guided synthetic transitions for the live policy.
+
+    Args:
+        model: the trained :class:`TrajectoryDiffusion` (or pass ``source=``).
+        policy: the live actor that guidance follows (held by reference: pass the actor
+            you train, and :meth:`update_policy_weights_` is a no-op; pass a copy and
+            :meth:`update_policy_weights_` copies new weights into it). ``None``: no policy
+            guidance (unconditional, or CFG with ``condition``).
+
+    Keyword Args:
+        frames_per_batch: requested transitions per batch (see the module docstring).
+        total_frames: total frames before the iterator stops (``-1``: endless).
+        guidance_scale: lambda of policy guidance.
+        schedule: guidance schedule name.
+        condition: ``() -> y`` returning the current CFG condition (conditional models).
+        cfg_scale: CFG weight.
+        replay_buffer: if given, batches are written there (valid flat transitions) and the
+            iterator yields ``None``.
+        like: a template batch whose keys the output gets exactly (:func:`conform_to`);
+            defaults to one sample of ``replay_buffer.offline_buffer`` when
+            ``replay_buffer`` is an ``OfflineToOnlineReplayBuffer``.
+        source: a ready :class:`SyntheticSource` (replaces ``model``, ``policy``,
+            ``guidance_scale``, ``schedule``, ``condition`` and ``cfg_scale``).
+        seed: seed of a new generator (when ``generator`` is not given).
+        generator: the randomness of the sampler (shared with ``source`` if both exist).
+        device: device of the yielded/written batches (``None``: the model's).
+        postproc: optional ``TensorDict -> TensorDict`` applied to each batch.
+    """
+
+    def __init__(
+        self,
+        model: TrajectoryDiffusion | None = None,
+        policy: nn.Module | None = None,
+        *,
+        frames_per_batch: int,
+        total_frames: int = -1,
+        guidance_scale: float = 1.0,
+        schedule: str = "cosine",
+        condition: Callable[[], torch.Tensor] | None = None,
+        cfg_scale: float = 1.0,
+        replay_buffer=None,
+        like: TensorDictBase | None = None,
+        source: SyntheticSource | None = None,
+        seed: int | None = None,
+        generator: torch.Generator | None = None,
+        device: torch.device | str | None = None,
+        postproc: Callable[[TensorDictBase], TensorDictBase] | None = None,
+    ):
+        super().__init__()
+        self.config = CODACollectorConfig(frames_per_batch, total_frames, guidance_scale, schedule, cfg_scale)
+        if source is None:
+            if model is None:
+                raise ValueError("CODACollector needs a model (or a SyntheticSource via source=)")
+            guidance = PolicyGuidance(policy, guidance_scale, schedule=schedule) if policy is not None else None
+            source = SyntheticSource(model, guidance=guidance, condition=condition,
+                                     config=SyntheticConfig(cfg_scale=cfg_scale))
+        elif policy is not None and source.policy is not policy:
+            raise ValueError("policy= differs from the policy of source=; give one of them")
+        if generator is None:
+            generator = source.generator if source.generator is not None else torch.Generator()
+            if seed is not None:
+                generator.manual_seed(seed)
+        source.generator = generator
+        self.source = source
+        self.generator = generator
+        self.horizon = source.model.config.horizon
+        self.windows_per_batch = math.ceil(frames_per_batch / self.horizon)
+        # the stock collector's names: requested size, and the size actually produced
+        self.requested_frames_per_batch = int(frames_per_batch)
+        self.frames_per_batch = self.windows_per_batch * self.horizon
+        self.total_frames = int(total_frames)
+        self.replay_buffer = replay_buffer
+        if like is None and replay_buffer is not None and hasattr(replay_buffer, "offline_buffer"):
+            like = _offline_template(replay_buffer)
+        self.like = like
+        self.device = torch.device(device) if device is not None else None
+        self.postproc = postproc
+        self._frames = 0
+        self._iter = -1
+        self._traj_count = 0
+        self.num_transitions = 0
+        self._shutdown = False
+
+    # ------------------------------------------------------------------ policy
+    @property
+    def policy(self) -> nn.Module | None:
+        """The policy that guidance follows (``None`` without policy guidance)."""
+        return self.source.policy
+
+    def update_policy_weights_(
+        self,
+        policy_or_weights: TensorDictBase | nn.Module | Mapping | None = None,
+        *,
+        weights: TensorDictBase | Mapping | None = None,
+        policy: nn.Module | None = None,
+        **kwargs,
+    ) -> None:
+        """Copy new weights into the collector's policy (in place, no-op for the live reference).
+
+        Args:
+            policy_or_weights: a module (its parameters and buffers are copied), a TensorDict
+                of weights (e.g. ``TensorDict.from_module(actor)``), or a ``state_dict``.
+                ``None``, or the collector's own policy object: nothing to do, the collector
+                already reads the live weights.
+            weights: keyword form of a TensorDict / state_dict.
+            policy: keyword form of a module.
+            **kwargs: ``worker_ids`` / ``model_id`` of the stock API; a single local worker
+                holds the only policy (``model_id`` must be ``None`` or ``"policy"``).
+
+        Raises:
+            ValueError: more than one source of weights, or another ``model_id``.
+            RuntimeError: weights are given but the collector has no policy.
+        """
+        given = [x for x in (policy_or_weights, weights, policy) if x is not None]
+        if len(given) > 1:
+            raise ValueError("give one of policy_or_weights, weights= or policy=")
+        model_id = kwargs.pop("model_id", None)
+        kwargs.pop("worker_ids", None)
+        if model_id not in (None, "policy"):
+            raise ValueError(f"CODACollector holds one model, 'policy'; got model_id={model_id!r}")
+        if kwargs:
+            raise TypeError(f"unexpected arguments {sorted(kwargs)}")
+        src = given[0] if given else None
+        target = self.policy
+        if src is None or src is target:
+            return
+        if target is None:
+            raise RuntimeError("this collector has no policy (no policy guidance) to update")
+        if isinstance(src, nn.Module):
+            src = TensorDict.from_module(src)
+        if isinstance(src, TensorDictBase):
+            dst = TensorDict.from_module(target)
+            with torch.no_grad():
+                dst.update_(src.to(dst.device) if dst.device is not None else src)
+        elif isinstance(src, Mapping):
+            target.load_state_dict(src)
+        else:
+            raise TypeError(f"cannot take weights from a {type(src).__name__}")
+
+    # ------------------------------------------------------------------ iteration
+    def _batch(self) -> TensorDictBase:
+        windows = self.source.generate_windows(self.windows_per_batch)
+        n, h = windows.shape
+        ids = torch.arange(self._traj_count, self._traj_count + n, device=windows.device)
+        windows.set(TRAJ_IDS, ids[:, None].expand(n, h).clone())
+        self._traj_count += n
+        return windows
+
+    def iterator(self) -> Iterator[TensorDictBase | None]:
+        """Yields ``[n, H]`` windows (or ``None`` after writing to ``replay_buffer``)."""
+        while not self._shutdown and (self.total_frames < 0 or self._frames < self.total_frames):
+            self._iter += 1
+            if self.pre_collect_hook is not None:
+                self.pre_collect_hook()
+            windows = self._batch()
+            self._frames += self.requested_frames_per_batch
+            valid = valid_transitions(windows)
+            self.num_transitions += valid.numel()
+            out = valid if self.replay_buffer is not None else windows
+            if self.like is not None:
+                out = conform_to(out, self.like)
+            if self.device is not None:
+                out = out.to(self.device)
+            if self.postproc is not None:
+                out = self.postproc(out)
+            if self.post_collect_hook is not None:
+                self.post_collect_hook(out)
+            if self.replay_buffer is not None:
+                self.replay_buffer.extend(out)
+                yield None
+            else:
+                yield out
+
+    # ------------------------------------------------------------------ bookkeeping
+    def set_seed(self, seed: int, static_seed: bool = False) -> int:
+        """Reseed the sampler's generator: the same seed gives the same batches (same weights).
+
+        Args:
+            seed: the seed.
+            static_seed: unused (one generator, no per-worker increment).
+
+        Returns:
+            ``seed``.
+        """
+        self.generator.manual_seed(int(seed))
+        return int(seed)
+
+    def state_dict(self) -> OrderedDict:
+        """Frames/iteration counters and the generator state (not the policy or model weights)."""
+        return OrderedDict(
+            frames=self._frames,
+            iter=self._iter,
+            traj_count=self._traj_count,
+            num_transitions=self.num_transitions,
+            generator=self.generator.get_state(),
+        )
+
+    def load_state_dict(self, state_dict: Mapping, **kwargs) -> None:
+        """Restore :meth:`state_dict`: iteration resumes with the same next batch."""
+        self._frames = int(state_dict["frames"])
+        self._iter = int(state_dict["iter"])
+        self._traj_count = int(state_dict.get("traj_count", 0))
+        self.num_transitions = int(state_dict.get("num_transitions", 0))
+        if state_dict.get("generator") is not None:
+            self.generator.set_state(state_dict["generator"])
+
+    def shutdown(self, timeout: float | None = None, close_env: bool = True,
+                 raise_on_error: bool = True) -> None:
+        """Stop iterating (there is no environment or worker to close)."""
+        self._shutdown = True
+
+    def __repr__(self) -> str:
+        total = "endless" if self.total_frames < 0 else self.total_frames
+        return (f"{type(self).__name__}(frames_per_batch={self.requested_frames_per_batch}, "
+                f"windows_per_batch={self.windows_per_batch}, horizon={self.horizon}, "
+                f"total_frames={total}, frames={self._frames}, guidance={self.source.guidance!r}, "
+                f"conditional={self.source.condition is not None}, "
+                f"replay_buffer={type(self.replay_buffer).__name__ if self.replay_buffer is not None else None})")
+
+
+def _offline_template(replay_buffer) -> TensorDictBase:
+    """One sample of an ``OfflineToOnlineReplayBuffer``'s offline part (the keys to match)."""
+    try:
+        return replay_buffer.offline_buffer.sample(1)
+    except Exception as err:  # noqa: BLE001 - any sampler may refuse a batch of one
+        raise ValueError(
+            "could not draw a template sample from the offline buffer to match its keys; "
+            "pass like=<one offline batch> to CODACollector"
+        ) from err
