@@ -9,8 +9,8 @@ Inverse: ``x = F_c^{-1}(sigmoid(z))`` with ``sigmoid(z)`` clipped to ``[u_0, u_{
 inverse lands in ``[min_c, max_c]`` of the training data: bounded variables (actions in
 [-1, 1], terminal flags in {0, 1}) keep their bounds exactly. The inverse is piecewise linear
 in ``u`` and therefore differentiable almost everywhere, which policy guidance relies on.
-Knot levels follow the ``(rank - 1/2)/T`` plotting positions; tied values (e.g. flags) map to
-the middle of their CDF step.
+The K knot levels are evenly spaced between the ``(rank - 1/2)/T`` plotting positions of the
+smallest and largest sample; tied values (e.g. flags) map to the middle of their CDF step.
 """
 
 from __future__ import annotations
@@ -76,31 +76,32 @@ class CDFNormalizer(nn.Module):
         if not torch.isfinite(data).all():
             bad = (~torch.isfinite(data)).any(0).nonzero().flatten().tolist()
             raise ValueError(f"CDFNormalizer.fit: non-finite values in channels {bad}")
-        k = min(self.num_knots, t)
+        k = self.num_knots
+        # knot levels: K evenly spaced plotting positions from 1/(2T) to 1 - 1/(2T); the knots are
+        # the data's quantiles there (linear interpolation between order statistics)
+        levels = torch.linspace(0.5 / t, 1 - 0.5 / t, k, dtype=torch.float64)
         sorted_data = data.to(torch.float64).sort(dim=0).values.T  # [C, T]
-        pos = torch.linspace(0, t - 1, k, dtype=torch.float64)
-        lo, hi = pos.floor().long(), pos.ceil().long()
+        pos = (levels * t - 0.5).clamp(0, t - 1)
+        lo = pos.floor().long()
+        hi = (lo + 1).clamp(max=t - 1)
         frac = pos - lo
         knots = sorted_data[:, lo] * (1 - frac) + sorted_data[:, hi] * frac
-        levels = ((pos + 0.5) / t).expand(self.num_channels, -1)
-        if k < self.num_knots:  # pad by repeating the last knot (a flat, unused segment)
-            pad = self.num_knots - k
-            knots = torch.cat([knots, knots[:, -1:].expand(-1, pad)], dim=1)
-            levels = torch.cat([levels, levels[:, -1:].expand(-1, pad)], dim=1)
+        levels = levels.expand(self.num_channels, -1)
         self.knots.copy_(knots.to(self.knots.dtype))
         self.levels.copy_(levels.to(self.levels.dtype))
         self.fitted.fill_(True)
         return self
 
-    def _to_rows(self, x: torch.Tensor) -> tuple[torch.Tensor, tuple]:
+    def _to_rows(self, x: torch.Tensor, num_channels: int | None = None) -> tuple[torch.Tensor, tuple]:
+        num_channels = num_channels or self.num_channels
         cd = self.channel_dim % x.ndim
-        if x.shape[cd] != self.num_channels:
+        if x.shape[cd] != num_channels:
             raise ValueError(
-                f"expected {self.num_channels} channels on dim {self.channel_dim}, got shape "
+                f"expected {num_channels} channels on dim {self.channel_dim}, got shape "
                 f"{list(x.shape)}"
             )
         moved = x.movedim(cd, 0)
-        return moved.reshape(self.num_channels, -1), (cd, moved.shape)
+        return moved.reshape(num_channels, -1), (cd, moved.shape)
 
     @staticmethod
     def _from_rows(rows: torch.Tensor, info: tuple) -> torch.Tensor:
@@ -119,19 +120,34 @@ class CDFNormalizer(nn.Module):
         u = 0.5 * (_interp(rows, knots, levels, True) + _interp(rows, knots, levels, False))
         return self._from_rows(u, info)
 
-    def inverse_cdf(self, u: torch.Tensor) -> torch.Tensor:
-        """``u -> x`` in ``[min, max]`` of the training data, differentiable in ``u``."""
+    def inverse_cdf(self, u: torch.Tensor, channels: slice | None = None) -> torch.Tensor:
+        """``u -> x`` in ``[min, max]`` of the training data, differentiable in ``u``.
+
+        The knot levels are evenly spaced, so the segment of ``u`` is found by index arithmetic
+        (no search): this is the hot path of policy guidance.
+
+        Args:
+            u: uniformised values with the channels on ``channel_dim``.
+            channels: optional slice of the normaliser's channels that ``u`` holds.
+        """
         self._check_fitted()
-        rows, info = self._to_rows(u)
-        knots, levels = self.knots.to(rows.dtype), self.levels.to(rows.dtype)
-        rows = torch.minimum(torch.maximum(rows, levels[:, :1]), levels[:, -1:])
-        return self._from_rows(_interp(rows, levels, knots, True), info)
+        knots, levels = self.knots, self.levels
+        if channels is not None:
+            knots, levels = knots[channels], levels[channels]
+        rows, info = self._to_rows(u, knots.shape[0])
+        knots, levels = knots.to(rows.dtype), levels.to(rows.dtype)
+        lo, hi = levels[:, :1], levels[:, -1:]
+        k = knots.shape[1]
+        pos = (torch.minimum(torch.maximum(rows, lo), hi) - lo) * ((k - 1) / (hi - lo))
+        i0 = pos.detach().floor().long().clamp(0, k - 2)
+        x0, x1 = knots.gather(1, i0), knots.gather(1, i0 + 1)
+        return self._from_rows(x0 + (pos - i0) * (x1 - x0), info)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Normalise: ``z = logit(F(x))`` (computed in float64, returned in ``x``'s dtype)."""
         return torch.logit(self.cdf(x.double())).to(x.dtype)
 
-    def inverse(self, z: torch.Tensor) -> torch.Tensor:
+    def inverse(self, z: torch.Tensor, channels: slice | None = None) -> torch.Tensor:
         """Denormalise: ``x = F^{-1}(sigmoid(z))`` (float64 inside, so the data's bounds are hit
-        exactly; returned in ``z``'s dtype)."""
-        return self.inverse_cdf(torch.sigmoid(z.double())).to(z.dtype)
+        exactly; returned in ``z``'s dtype). ``channels`` selects a slice of the channels."""
+        return self.inverse_cdf(torch.sigmoid(z.double()), channels).to(z.dtype)

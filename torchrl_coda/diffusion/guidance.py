@@ -85,6 +85,17 @@ def policy_log_prob(
     if _is_probabilistic(policy):
         with torch.no_grad():
             dist = policy.get_dist(inputs)
+        dist_shape = tuple(dist.batch_shape + dist.event_shape)
+        try:
+            ok = torch.broadcast_shapes(dist_shape, action.shape) == action.shape
+        except RuntimeError:
+            ok = False
+        if not ok:
+            raise ValueError(
+                f"policy distribution over {action_key!r} has shape {list(dist_shape)}, the "
+                f"trajectories' action channels give {list(action.shape)}; the policy must "
+                "output one action per agent of the model's layout"
+            )
         eps = 1e-5 * (high - low)
         lp = dist.log_prob(action.clamp(low + eps, high - eps))
         # TanhNormal / Independent give [B, H, N]; elementwise distributions give [B, H, N, A]
@@ -94,10 +105,22 @@ def policy_log_prob(
     if mean.shape != action.shape:
         raise ValueError(
             f"policy output {action_key!r} has shape {list(mean.shape)}, the trajectories' "
-            f"action channels give {list(action.shape)}"
+            f"action channels give {list(action.shape)}; the policy must output one action "
+            "per agent of the model's layout"
         )
     sq = (action - mean).pow(2).flatten(batch).sum(-1)
     return -0.5 * sq / surrogate_std**2
+
+
+def _module_device(module) -> torch.device | None:
+    """Device of a module's first parameter or buffer (``None`` if it has neither)."""
+    for getter in ("parameters", "buffers"):
+        fn = getattr(module, getter, None)
+        if fn is not None:
+            t = next(iter(fn()), None)
+            if t is not None:
+                return t.device
+    return None
 
 
 class PolicyGuidance:
@@ -114,6 +137,8 @@ class PolicyGuidance:
 
     Args:
         policy: the live joint policy (held by reference; never copied or put in eval mode).
+            It may live on another device than the model: its inputs are moved to the device
+            of its first parameter and the log-likelihood (with its gradient) moved back.
         scale: lambda >= 0 (paper: 0.6 to 1.0 on MaMuJoCo).
         schedule: per-step shape of lambda_n (:func:`guidance_schedule`), default ``"cosine"``.
         surrogate_std: std of the Gaussian surrogate for deterministic actors.
@@ -151,6 +176,10 @@ class PolicyGuidance:
 
     def trajectory_log_prob(self, td: TensorDictBase, layout: TrajectoryLayout) -> torch.Tensor:
         """``[B]`` sum over horizon and agents of the policy log-likelihood of ``td``'s actions."""
+        dev = _module_device(self.policy)
+        if dev is not None and td.device is not None and dev != td.device:
+            # a policy on another device than the model: score there (grads flow through .to)
+            return self.trajectory_log_prob(td.to(dev), layout).to(td.device)
         if self.log_prob is not None:
             lp = self.log_prob(self.policy, td)
         else:
@@ -166,48 +195,61 @@ class PolicyGuidance:
 
     def policy_inputs(self, x: torch.Tensor, layout: TrajectoryLayout) -> TensorDict:
         """Transitions ``[B, H]`` (observations, state, actions) from channels ``[B, C, H]``."""
-        b, _, h = x.shape
-        xt = x.transpose(1, 2)
+        state = x[:, layout.slice("state")] if layout.state_dim else None
+        return self._inputs(x[:, layout.slice("observation")], x[:, layout.action_channels], state, layout)
+
+    def _inputs(self, obs, act, state, layout: TrajectoryLayout) -> TensorDict:
+        b, _, h = obs.shape
         k = layout.keys
         td = TensorDict(
             {
-                k.observation: xt[..., layout.slice("observation")].reshape(
-                    b, h, layout.n_agents, layout.obs_dim
-                ),
-                k.action: xt[..., layout.slice("action")].reshape(
-                    b, h, layout.n_agents, layout.action_dim
-                ),
+                k.observation: obs.transpose(1, 2).reshape(b, h, layout.n_agents, layout.obs_dim),
+                k.action: act.transpose(1, 2).reshape(b, h, layout.n_agents, layout.action_dim),
             },
             batch_size=[b, h],
-            device=x.device,
+            device=obs.device,
         )
-        if layout.state_dim:
-            td.set(k.state, xt[..., layout.slice("state")])
+        if state is not None:
+            td.set(k.state, state.transpose(1, 2))
         if self.recurrent:
-            is_init = torch.zeros(b, h, 1, dtype=torch.bool, device=x.device)
+            is_init = torch.zeros(b, h, 1, dtype=torch.bool, device=obs.device)
             is_init[:, 0] = True
             td.set("is_init", is_init)
         return td
 
+    def gradient(self, denoised: torch.Tensor, layout: TrajectoryLayout, normalizer: CDFNormalizer) -> torch.Tensor:
+        """``g = grad_{z_a} sum_t sum_i log pi_i(a_bar | o_bar)`` at the denoised estimate, ``[B, A_all, H]``.
+
+        Observations (and state) are read from ``denoised`` through the inverse normaliser
+        without grad; only the action channels are differentiated, through the (piecewise-linear,
+        differentiable) inverse normaliser.
+        """
+        acts, obs_sl, st_sl = layout.action_channels, layout.slice("observation"), layout.slice("state")
+        z = denoised.detach()
+        obs = normalizer.inverse(z[:, obs_sl], obs_sl)
+        state = normalizer.inverse(z[:, st_sl], st_sl) if layout.state_dim else None
+        with torch.enable_grad():
+            z_act = z[:, acts].clone().requires_grad_(True)
+            act = normalizer.inverse(z_act, acts)
+            logp = self.trajectory_log_prob(self._inputs(obs, act, state, layout), layout)
+            (g,) = torch.autograd.grad(logp.sum(), z_act)
+        return torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0)
+
     def step_hook(self, layout: TrajectoryLayout, normalizer: CDFNormalizer):
         """Bind to a model's layout and normaliser; returns the sampler step hook."""
         acts = layout.action_channels
+        cache: dict[int, list[float]] = {}
 
         def hook(x_hat, denoised, sigma_hat, step, num_steps):
-            lam = self.scale * float(guidance_schedule(self.schedule, num_steps)[step])
+            if num_steps not in cache:
+                cache[num_steps] = (self.scale * guidance_schedule(self.schedule, num_steps)).tolist()
+            lam = cache[num_steps][step]
             if lam == 0.0:
                 return x_hat
-            with torch.enable_grad():
-                z = denoised.detach()
-                z_act = z[:, acts].clone().requires_grad_(True)
-                z_full = torch.cat([z[:, : acts.start], z_act, z[:, acts.stop :]], dim=1)
-                x_bar = normalizer.inverse(z_full)
-                logp = self.trajectory_log_prob(self.policy_inputs(x_bar, layout), layout)
-                (g,) = torch.autograd.grad(logp.sum(), z_act)
-            g = torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0)
-            norm = g.flatten(1).norm(dim=1).clamp_min(1e-12).view(-1, 1, 1)
+            g = self.gradient(denoised, layout, normalizer)
+            g_hat = g / g.flatten(1).norm(dim=1).clamp_min(1e-12).view(-1, 1, 1)
             out = x_hat.clone()
-            out[:, acts] += lam * (g / norm)
+            out[:, acts] += lam * g_hat
             return out
 
         return hook
