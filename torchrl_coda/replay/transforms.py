@@ -12,8 +12,11 @@ that is regenerated for the *live* policy every ``refresh_every`` samples::
 Batches of transitions ``[B]`` get synthetic transitions; batches of windows ``[B, L]`` (e.g.
 from ``SliceSampler``) get synthetic windows (``L <= H - 1``, H the model horizon, so every
 synthetic step has a known successor). Keys of the batch that the model does not generate are
-zero-filled on synthetic rows, and ``"index"`` is -1 there (not a storage slot: filter
-``~batch["synthetic"]`` before updating priorities). The model and the policy are held as
+zero-filled on synthetic rows, and an ``"index"`` present in the batch is set to -1 there.
+Note that ``TensorDictReplayBuffer`` writes its ``"index"`` (and other sampling info) *after*
+the transforms have run (torchrl 0.15), so there synthetic rows carry the storage slot of the
+real row they replaced: filter ``~batch["synthetic"]`` before using ``"index"`` (e.g. for
+priority updates). The model and the policy are held as
 plain references, so ``append_transform`` neither puts the policy in eval mode nor saves either
 in the buffer's ``state_dict`` (which holds the pool and the counters instead).
 """
@@ -31,6 +34,30 @@ from torchrl_coda.data.keys import SYNTHETIC
 from torchrl_coda.diffusion.guidance import PolicyGuidance
 from torchrl_coda.diffusion.model import TrajectoryDiffusion
 from torchrl_coda.replay.synthetic import SyntheticConfig, SyntheticSource, valid_transitions
+
+
+def _check_common_shapes(batch: TensorDictBase, rows: TensorDictBase) -> None:
+    """Raise a ``ValueError`` naming the key if synthetic rows do not fit the buffer's batch.
+
+    Keys only the batch has are fine (they are zero-filled on synthetic rows); a key both have
+    must have the same per-row shape (up to broadcasting of the synthetic value).
+    """
+    nb, nr = batch.batch_dims, rows.batch_dims
+    for key in batch.keys(True, True):
+        if key not in rows.keys(True, True):
+            continue
+        want, got = tuple(batch.get(key).shape[nb:]), tuple(rows.get(key).shape[nr:])
+        try:
+            ok = tuple(torch.broadcast_shapes(got, want)) == want
+        except RuntimeError:
+            ok = False
+        if not ok:
+            raise ValueError(
+                f"CODATransform: synthetic field {key!r} has per-row shape {list(got)}, the "
+                f"replay buffer's data have {list(want)}; the diffusion model / synthetic source "
+                "was built for another layout (agents, observation or action sizes): fit it "
+                "on this buffer's data"
+            )
 
 
 class CODATransform(Transform):
@@ -133,13 +160,14 @@ class CODATransform(Transform):
         pool = self._pool_for(tensordict)
         if pool.shape[0] == 0:
             raise RuntimeError("the synthetic pool has no valid transitions; generate longer windows")
-        dev = out.device if out.device is not None else tensordict.get(SYNTHETIC, pool).device
+        dev = out.device if out.device is not None else out.get(SYNTHETIC).device
         pos = torch.randperm(b, generator=self.generator)[:k]
         pick = torch.randint(pool.shape[0], (k,), generator=self.generator)
         rows = pool[pick]
         if dev is not None:
             rows = rows.to(dev)
         fill = out[pos].clone()
+        _check_common_shapes(fill, rows)
         for key in fill.keys(True, True):
             if key in rows.keys(True, True):
                 fill.set_(key, rows.get(key).to(fill.get(key).dtype).expand_as(fill.get(key)))
