@@ -16,6 +16,7 @@ what the run reached.
 
     python examples/polynomial_games.py --out outputs/polynomial_games        # full figure run
     python examples/polynomial_games.py --quick                                # smoke run
+    python examples/polynomial_games.py --quick --device cuda                  # diffusion on GPU
 """
 
 from __future__ import annotations
@@ -42,6 +43,7 @@ from torchrl_coda.modules import BiasActor, KnownRewardCritic
 from torchrl_coda.objectives import MADDPGLoss
 from torchrl_coda.replay.synthetic import SyntheticConfig, SyntheticSource
 from torchrl_coda.train import BiasTrainConfig, train_bias_actor
+from torchrl_coda.utils import resolve_device
 
 METHODS = ("none", "unconditional", "return_conditioned", "coda_cfg", "coda_guidance")
 
@@ -74,6 +76,7 @@ class Config:
     workers: int = 2
     seed: int = 0
     out: str = "outputs/polynomial_games"
+    device: str = "cpu"  # where the diffusion models train and sample ("cuda", "auto")
     quick: bool = False
 
     def __post_init__(self):
@@ -97,7 +100,7 @@ def fit_models(game, data, cfg: Config, gen: torch.Generator) -> tuple[dict, dic
 
     def noisy_action(windows, g):  # p(y | tau) = N(y; a, s^2): a Gaussian policy likelihood
         a = windows["agent", "action"][:, 0, :, 0]
-        return a + cfg.cond_noise * torch.randn(a.shape, generator=g)
+        return a + cfg.cond_noise * torch.randn(a.shape, generator=g).to(a.device)
 
     def window_return(windows, g):
         return windows["next", "agent", "reward"][:, :, 0, 0].sum(1, keepdim=True)
@@ -114,7 +117,7 @@ def fit_models(game, data, cfg: Config, gen: torch.Generator) -> tuple[dict, dic
             cond_dim={"unconditional": 0, "return": 1, "action": 2}[kind],
         )
         t0 = time.perf_counter()
-        model = TrajectoryDiffusion.from_data(data, dc)
+        model = TrajectoryDiffusion.from_data(data, dc, device=cfg.device)
         model.fit(steps=cfg.diffusion_steps, condition=conditions[kind], generator=gen, progress=False)
         seconds[kind] = time.perf_counter() - t0
         model.save(os.path.join(cfg.out, "models", f"{game.name}_{kind}.pt"))
@@ -297,6 +300,7 @@ def summary(results: dict) -> str:
 
 
 def main(cfg: Config) -> dict:
+    resolve_device(cfg.device)  # fail before any work if e.g. CUDA is absent
     os.makedirs(os.path.join(cfg.out, "models"), exist_ok=True)
     t0 = time.perf_counter()
     if cfg.workers > 1 and len(cfg.games) > 1:
@@ -329,7 +333,11 @@ def parse_args(argv=None) -> Config:
     args = p.parse_args(argv)
     kw = vars(args)
     kw["games"], kw["methods"] = tuple(kw["games"]), tuple(kw["methods"])
-    return Config(**kw)
+    try:
+        resolve_device(kw["device"])
+        return Config(**kw)
+    except ValueError as err:
+        p.error(str(err))
 
 
 if __name__ == "__main__":

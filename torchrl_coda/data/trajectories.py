@@ -85,11 +85,13 @@ class TrajectoryLayout:
             if key not in td.keys(True):
                 raise KeyError(f"transitions are missing the key {key!r} (DESIGN §3 layout)")
         obs, act = td.get(keys.observation), td.get(keys.action)
-        if obs.ndim != nb + 2 or act.ndim != nb + 2:
-            raise ValueError(
-                f"{keys.observation!r} and {keys.action!r} must be [*batch, N, D]; got shapes "
-                f"{list(obs.shape)} and {list(act.shape)} for batch {list(td.batch_size)}"
-            )
+        for key, value in ((keys.observation, obs), (keys.action, act)):
+            if value.ndim != nb + 2:
+                raise ValueError(
+                    f"field {key!r} has shape {list(value.shape)}; it must be [*batch, N, D] "
+                    f"(agents, features) for batch {list(td.batch_size)}: add the agent "
+                    "dimension (e.g. unsqueeze(-2) for one agent)"
+                )
         if obs.shape[nb] != act.shape[nb]:
             raise ValueError(
                 f"agent count differs: {keys.observation!r} has {obs.shape[nb]} agents, "
@@ -241,13 +243,20 @@ class TrajectoryLayout:
                 raise KeyError(f"transitions are missing the key {key!r} (DESIGN §3 layout)")
             got = tuple(td.get(key).shape[nb:])
             if got != shape:
+                agents = ""
+                if key != k.state and len(got) == 2 and got[0] != self.n_agents:
+                    agents = f" the data have {got[0]} agents, the model {self.n_agents};"
                 raise ValueError(
                     f"field {key!r} has per-step shape {list(got)}, the layout expects "
                     f"{list(shape)} (n_agents={self.n_agents}, obs_dim={self.obs_dim}, "
-                    f"action_dim={self.action_dim}, state_dim={self.state_dim})"
+                    f"action_dim={self.action_dim}, state_dim={self.state_dim});{agents} build "
+                    "the model from these data (TrajectoryDiffusion.from_data) or pass data in "
+                    "the model's layout"
                 )
         if _terminated_key(td) is None:
-            raise KeyError("transitions need ('next', 'terminated') or ('next', 'done')")
+            raise KeyError(
+                "transitions need ('next', 'terminated') or ('next', 'done'); add the episode-end flags"
+            )
 
 
 def _terminated_key(td: TensorDictBase):

@@ -87,7 +87,9 @@ def policy_log_prob(
             dist = policy.get_dist(inputs)
         dist_shape = tuple(dist.batch_shape + dist.event_shape)
         try:
-            ok = torch.broadcast_shapes(dist_shape, action.shape) == action.shape
+            # leading (batch, time) dims may broadcast; the per-step [N, A] block must match
+            ok = (torch.broadcast_shapes(dist_shape, action.shape) == action.shape
+                  and dist_shape[-2:] == tuple(action.shape[-2:]))
         except RuntimeError:
             ok = False
         if not ok:

@@ -8,6 +8,7 @@ import torch
 
 from torchrl_coda.diffusion.precond import EDMPrecond, edm_loss_weight
 from torchrl_coda.diffusion.schedule import sample_training_sigma
+from torchrl_coda.utils import randn
 
 
 @dataclass
@@ -47,7 +48,8 @@ def edm_loss(
         config: training-noise distribution (paper defaults when ``None``).
         cond: optional condition ``[B, Y]``.
         cond_mask: optional ``[B]`` bool, False where the condition is dropped.
-        generator: source of the noise levels and of the noise.
+        generator: source of the noise levels and of the noise (on any device: the noise is
+            drawn where the generator lives and moved to ``x``'s device).
 
     Returns:
         Scalar loss.
@@ -63,7 +65,7 @@ def edm_loss(
         device=x.device,
         dtype=x.dtype,
     )
-    noise = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+    noise = randn(x.shape, generator, device=x.device, dtype=x.dtype)
     denoised = denoiser(x + sigma.view(-1, 1, 1) * noise, sigma, cond, cond_mask)
     per_sample = (denoised - x).pow(2).flatten(1).mean(1)
     return (edm_loss_weight(sigma, denoiser.sigma_data) * per_sample).mean()

@@ -11,7 +11,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import signal
 import tempfile
+import threading
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -34,9 +36,13 @@ from torchrl_coda.diffusion.precond import EDMPrecond
 from torchrl_coda.diffusion.sampler import HeunSamplerConfig, heun_sampler
 from torchrl_coda.diffusion.schedule import karras_sigmas
 from torchrl_coda.diffusion.unet1d import TemporalUNet1D, UNet1DConfig
+from torchrl_coda.utils import rand, randint, randn, resolve_device
 
 Condition = Callable[[TensorDictBase, torch.Generator | None], torch.Tensor]
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2  # 2 adds the training generator's state and the fit target (1 still loads)
+DEFAULT_FIT_STEPS = 10_000
+# config entries that fix the weights' shapes: a checkpoint must agree on them to be loaded
+ARCHITECTURE_KEYS = ("horizon", "unet", "cond_dim", "num_knots")
 
 
 @dataclass
@@ -89,8 +95,15 @@ class DiffusionConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "DiffusionConfig":
-        """Build from a (possibly nested) dict; unknown keys raise a ``TypeError`` naming them."""
+        """Build from a (possibly nested) dict, e.g. a checkpoint's or a JSON file's config.
+
+        Raises:
+            TypeError: an unknown (e.g. mistyped) key, naming it and listing the known keys,
+                or a value of the wrong type, naming the field.
+        """
         nested = {"unet": UNet1DConfig, "loss": EDMLossConfig, "sampler": HeunSamplerConfig}
+        if not isinstance(d, dict):
+            raise TypeError(f"DiffusionConfig.from_dict expects a dict, got {type(d).__name__}")
         d = dict(d)
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - known)
@@ -102,10 +115,41 @@ class DiffusionConfig:
                 bad = sorted(set(d[name]) - sub_known)
                 if bad:
                     raise TypeError(f"unknown DiffusionConfig.{name} keys {bad}; known: {sorted(sub_known)}")
+                _check_value_types(sub, d[name], f"DiffusionConfig.{name}")
                 d[name] = sub(**d[name])
+            elif name in d and not isinstance(d[name], sub):
+                raise TypeError(
+                    f"DiffusionConfig.{name} must be a dict or a {sub.__name__}, got "
+                    f"{type(d[name]).__name__}"
+                )
+        _check_value_types(cls, d, "DiffusionConfig")
         if isinstance(d.get("unet"), UNet1DConfig):
             d["unet"].dim_mults = tuple(d["unet"].dim_mults)
         return cls(**d)
+
+
+_SCALAR_TYPES = {"int": (int,), "float": (int, float), "bool": (bool,), "str": (str,)}
+
+
+def _check_value_types(cls, d: dict, prefix: str) -> None:
+    """Raise a ``TypeError`` naming the field if a scalar entry of ``d`` has the wrong type."""
+    for f in dataclasses.fields(cls):
+        if f.name not in d:
+            continue
+        v, t = d[f.name], str(f.type).replace(" ", "")
+        optional = t.endswith("|None")
+        base = t[: -len("|None")] if optional else t
+        if v is None and optional:
+            continue
+        if base in _SCALAR_TYPES:
+            ok = isinstance(v, _SCALAR_TYPES[base]) and (base == "bool" or not isinstance(v, bool))
+        elif base.startswith("tuple[int"):
+            ok = isinstance(v, (list, tuple)) and all(isinstance(i, int) for i in v)
+        else:
+            continue
+        if not ok:
+            want = base + (" or None" if optional else "")
+            raise TypeError(f"{prefix}.{f.name} must be {want}, got {v!r} ({type(v).__name__}); fix its value")
 
 
 def _flat_transitions(data) -> TensorDictBase:
@@ -113,7 +157,7 @@ def _flat_transitions(data) -> TensorDictBase:
     if hasattr(data, "storage") and hasattr(data, "sample"):  # a TorchRL ReplayBuffer / dataset
         n = len(data)
         if n == 0:
-            raise ValueError("the replay buffer is empty")
+            raise ValueError("the dataset is empty: the replay buffer holds no transitions; extend() it first")
         data = data.storage.get(torch.arange(n)) if hasattr(data.storage, "get") else data[:n]
     if not isinstance(data, TensorDictBase):
         raise TypeError(f"expected a TensorDict or a TorchRL replay buffer, got {type(data).__name__}")
@@ -146,11 +190,20 @@ class TrajectoryDiffusion(torch.nn.Module):
         layout: the channel layout.
         config: the model config.
         sigma_data: std of the normalised data (overrides ``config.sigma_data``).
+        device: where the model lives and computes (``"cpu"``, ``"cuda"``, ``"auto"``, a
+            ``torch.device``; default CPU). ``"cuda"`` without CUDA raises ``ValueError``
+            (see :func:`torchrl_coda.utils.resolve_device`).
+
+    Attributes:
+        generator: the training generator of the last :meth:`fit` (or the one restored by
+            :meth:`load` / ``fit(resume_from=...)``); its state is saved in checkpoints so that
+            a resumed fit continues the same random stream.
     """
 
     def __init__(self, layout: TrajectoryLayout, config: DiffusionConfig | None = None,
-                 sigma_data: float | None = None):
+                 sigma_data: float | None = None, device: str | torch.device | None = None):
         super().__init__()
+        dev = resolve_device(device)
         self.layout = layout
         self.config = config or DiffusionConfig()
         c = layout.num_channels
@@ -159,31 +212,45 @@ class TrajectoryDiffusion(torch.nn.Module):
         net = TemporalUNet1D(c, self.config.horizon, self.config.cond_dim, self.config.unet)
         self.denoiser = EDMPrecond(net, sd)
         self.ema = make_ema(self.denoiser, self.config.ema_decay)
+        self.to(dev)
         self.optimizer = torch.optim.Adam(self.denoiser.parameters(), lr=self.config.lr)
         self.step = 0
+        self.generator: torch.Generator | None = None
+        self._fit_target: int | None = None
         self._data: dict | None = None
 
     # ------------------------------------------------------------------ construction
     @classmethod
     def from_data(cls, data, config: DiffusionConfig | None = None,
-                  keys: TransitionKeys | None = None, **bounds) -> "TrajectoryDiffusion":
-        """A model whose layout and normaliser come from offline transitions (flat ``[T]``)."""
+                  keys: TransitionKeys | None = None, *, device: str | torch.device | None = None,
+                  **bounds) -> "TrajectoryDiffusion":
+        """A model whose layout and normaliser come from offline transitions (flat ``[T]``).
+
+        Args:
+            data: transitions ``[T]``, windows ``[B, H]`` or a TorchRL replay buffer.
+            config: the model config.
+            keys: field names (default group ``"agent"``, state ``"state"``).
+            device: where the model lives (see the class docstring).
+            **bounds: ``action_low`` / ``action_high`` (default ``[-1, 1]``).
+        """
         td = _flat_transitions(data)
         if td.batch_size.numel() == 0:
-            raise ValueError("the dataset is empty (no transitions)")
+            raise ValueError("the dataset is empty (no transitions); pass a non-empty dataset")
         flat = td.reshape(-1) if td.batch_dims == 2 else td
         layout = TrajectoryLayout.from_tensordict(flat, keys, **bounds)
-        model = cls(layout, config)
+        model = cls(layout, config, device=device)
         model.prepare_data(td)
         return model
 
     @classmethod
     def from_specs(cls, observation_spec, action_spec, horizon: int = 20,
                    config: DiffusionConfig | None = None, group: str = "agent",
-                   state_key: str = "state") -> "TrajectoryDiffusion":
+                   state_key: str = "state", *, device: str | torch.device | None = None,
+                   ) -> "TrajectoryDiffusion":
         """A model whose channel layout comes from a TorchRL env's full observation/action specs."""
         config = dataclasses.replace(config or DiffusionConfig(), horizon=horizon)
-        return cls(TrajectoryLayout.from_specs(observation_spec, action_spec, group, state_key), config)
+        layout = TrajectoryLayout.from_specs(observation_spec, action_spec, group, state_key)
+        return cls(layout, config, device=device)
 
     @property
     def device(self) -> torch.device:
@@ -197,20 +264,28 @@ class TrajectoryDiffusion(torch.nn.Module):
         data ``[B, H]`` are used as they are.
 
         Raises:
-            ValueError / KeyError naming the field for bad data (see README "Bad input").
+            ValueError / KeyError naming the field for bad data (docs/bad_inputs.md).
         """
         td = _flat_transitions(data)
         h = self.config.horizon
         if td.batch_size.numel() == 0:
-            raise ValueError("the dataset is empty (no transitions)")
+            raise ValueError("the dataset is empty (no transitions); pass a non-empty dataset")
+        if td.batch_dims not in (1, 2):
+            raise ValueError(
+                f"data must have batch [T] (transitions) or [B, H] (windows), got "
+                f"{list(td.batch_size)}; reshape(-1) flat transitions first"
+            )
         self.layout.check(td)
         _validate_values(td, self.layout)
         if td.batch_dims == 2:
             if td.shape[1] != h:
-                raise ValueError(f"windowed data have H = {td.shape[1]}, the model has horizon {h}")
+                raise ValueError(
+                    f"windowed data have H = {td.shape[1]}, the model has horizon {h}; pass "
+                    f"windows of length {h} or flat [T] transitions"
+                )
             flat = self.layout.to_channels(td).transpose(1, 2).reshape(-1, self.layout.num_channels)
             starts = torch.arange(td.shape[0]) * h
-        elif td.batch_dims == 1:
+        else:
             ends = episode_ends(td)
             if not bool(ends.any()) and h > 1:
                 raise ValueError(
@@ -224,8 +299,6 @@ class TrajectoryDiffusion(torch.nn.Module):
                     f"horizon H = {h} is longer than every episode in the dataset; use a "
                     "smaller horizon"
                 )
-        else:
-            raise ValueError(f"data must have batch [T] or [B, H], got {list(td.batch_size)}")
         flat = flat.to(self.device)
         if not bool(self.normalizer.fitted):
             self.normalizer.fit(flat)
@@ -245,7 +318,7 @@ class TrajectoryDiffusion(torch.nn.Module):
     def fit(
         self,
         data=None,
-        steps: int = 10_000,
+        steps: int | None = None,
         *,
         condition: Condition | None = None,
         generator: torch.Generator | None = None,
@@ -253,70 +326,139 @@ class TrajectoryDiffusion(torch.nn.Module):
         checkpoint_path: str | os.PathLike | None = None,
         checkpoint_every: int = 1000,
         callback: Callable[[int, float], None] | None = None,
+        resume_from: str | os.PathLike | None = None,
     ) -> list[float]:
         """Train the denoiser for ``steps`` Adam steps on random windows of the data.
+
+        Interruption: with ``checkpoint_path`` set, SIGINT and SIGTERM received during the
+        fit are deferred to the end of the current step; the model is then saved to
+        ``checkpoint_path`` and the signal is re-delivered to the handler that was installed
+        before (``KeyboardInterrupt`` for SIGINT, termination for SIGTERM by default). The
+        handlers are installed only for the duration of the fit (main thread only; a signal
+        that was ignored stays ignored). A ``KeyboardInterrupt`` raised by ``callback`` also
+        saves before propagating.
+
+        Resuming: ``fit(data, resume_from=path)`` loads the checkpoint (weights, EMA,
+        normaliser, optimiser, step, training-generator state) and continues; with
+        ``steps=None`` it runs the steps the interrupted fit had left, so that the final
+        weights equal those of an uninterrupted run bit for bit (given the same data and
+        ``condition``). ``TrajectoryDiffusion.load(path)`` followed by ``fit(data, steps=k)``
+        does the same with an explicit step count (the restored generator is used when none
+        is passed).
 
         Args:
             data: offline transitions (``[T]`` TensorDict, ``[B, H]`` windows, or a TorchRL
                 replay buffer); ``None`` reuses the data given before.
-            steps: number of *additional* gradient steps.
+            steps: number of *additional* gradient steps (default 10 000; when resuming,
+                default: the steps the checkpointed fit had left).
             condition: for a conditional model (``cond_dim > 0``), maps a batch of raw windows
-                ``[B, H]`` (and the generator) to conditions ``[B, cond_dim]``; dropped with
-                probability ``cond_dropout``.
-            generator: source of all training randomness (batches, noise, dropout).
+                ``[B, H]`` (on the model's device) and the generator to conditions
+                ``[B, cond_dim]``; dropped with probability ``cond_dropout``. Draw its noise on
+                ``generator.device`` and move it to the windows' device.
+            generator: source of all training randomness (batches, noise, dropout); may be a
+                CPU generator for a CUDA model (numbers are drawn on the generator's device
+                and moved). ``None``: :attr:`generator` if a checkpoint restored one, else
+                torch's global RNG (then a resumed run is not bit-identical).
             progress: show a tqdm bar.
-            checkpoint_path: if given, save there (atomically) every ``checkpoint_every`` steps
-                and at the end.
+            checkpoint_path: if given, save there (atomically) every ``checkpoint_every`` steps,
+                at the end, and on interruption.
+            checkpoint_every: steps between periodic checkpoints.
             callback: called as ``callback(step, loss)`` after every step.
+            resume_from: a checkpoint written by :meth:`save` / a previous fit to continue from.
+                Its generator state is loaded into ``generator`` (or a new generator).
 
         Returns:
-            The loss of each step.
+            The loss of each step run by this call.
+
+        Raises:
+            ValueError: no data, a condition mismatch, a checkpoint of another configuration,
+                or ``steps < 0``.
         """
+        if resume_from is not None:
+            state = load_checkpoint(resume_from, map_location=self.device)
+            _require_model_checkpoint(state, resume_from)
+            self.load_state(state)
+            generator = _restore_generator(state, generator)
+            if steps is None:
+                if state.get("fit_target") is None:
+                    raise ValueError(
+                        f"checkpoint {os.fspath(resume_from)!r} does not record how many steps "
+                        "its fit had left; pass steps="
+                    )
+                steps = max(int(state["fit_target"]) - self.step, 0)
+        if steps is None:
+            steps = DEFAULT_FIT_STEPS
+        if steps < 0:
+            raise ValueError(f"fit steps must be >= 0, got {steps}")
+        if checkpoint_every < 1:
+            raise ValueError(f"checkpoint_every must be >= 1, got {checkpoint_every}")
         if data is not None:
             self.prepare_data(data)
         if self._data is None:
-            raise ValueError("fit() needs data the first time it is called")
+            raise ValueError("fit() needs data the first time it is called (and after load())")
         if (self.config.cond_dim > 0) != (condition is not None):
             raise ValueError(
                 "a conditional model (cond_dim > 0) needs condition=..., an unconditional one "
                 f"takes none (cond_dim = {self.config.cond_dim})"
             )
-        h, dev = self.config.horizon, self.device
-        starts, norm, raw = self._data["starts"], self._data["norm"], self._data["raw"]
-        losses = []
+        if generator is None:
+            generator = self.generator
+        self.generator = generator
+        self._fit_target = self.step + steps
+        losses: list[float] = []
+        pending: list[int] = []
+        previous = _install_deferring_handlers(pending) if checkpoint_path is not None else {}
         self.denoiser.train()
         bar = tqdm(range(steps), desc="diffusion fit", disable=not progress, leave=False)
-        for _ in bar:
-            pick = torch.randint(starts.numel(), (self.config.batch_size,), generator=generator,
-                                 device="cpu").to(dev)
-            x = gather_windows(norm, starts[pick], h)
-            cond = mask = None
-            if condition is not None:
-                windows = self.layout.from_channels(gather_windows(raw, starts[pick], h))
-                cond = condition(windows, generator).to(dev, torch.float32)
-                keep = torch.rand(x.shape[0], generator=generator) >= self.config.cond_dropout
-                mask = keep.to(dev)
-            loss = edm_loss(self.denoiser, x, self.config.loss, cond=cond, cond_mask=mask,
-                            generator=generator)
-            self.optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if self.config.grad_clip is not None:
-                torch.nn.utils.clip_grad_norm_(self.denoiser.parameters(), self.config.grad_clip)
-            self.optimizer.step()
-            self.ema.update_parameters(self.denoiser)
-            self.step += 1
-            value = float(loss.detach())
-            losses.append(value)
-            if callback is not None:
-                callback(self.step, value)
-            if progress and self.step % 50 == 0:
-                bar.set_postfix(loss=f"{value:.4f}")
-            if checkpoint_path is not None and self.step % checkpoint_every == 0:
+        try:
+            for _ in bar:
+                value = self._train_step(condition, generator)
+                losses.append(value)
+                try:
+                    if callback is not None:
+                        callback(self.step, value)
+                except KeyboardInterrupt:
+                    if checkpoint_path is not None:
+                        self.save(checkpoint_path)
+                    raise
+                if pending:
+                    break
+                if progress and self.step % 50 == 0:
+                    bar.set_postfix(loss=f"{value:.4f}")
+                if checkpoint_path is not None and self.step % checkpoint_every == 0:
+                    self.save(checkpoint_path)
+            if checkpoint_path is not None:
                 self.save(checkpoint_path)
-        if checkpoint_path is not None:
-            self.save(checkpoint_path)
-        self.denoiser.eval()
+        finally:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            bar.close()
+            self.denoiser.eval()
+        if pending:  # saved at a step boundary: now let the previous handler act
+            signal.raise_signal(pending[0])
         return losses
+
+    def _train_step(self, condition: Condition | None, generator: torch.Generator | None) -> float:
+        """One Adam step on a random batch of windows; returns the loss."""
+        h, dev = self.config.horizon, self.device
+        starts, norm, raw = self._data["starts"], self._data["norm"], self._data["raw"]
+        pick = randint(starts.numel(), (self.config.batch_size,), generator, device=dev)
+        x = gather_windows(norm, starts[pick], h)
+        cond = mask = None
+        if condition is not None:
+            windows = self.layout.from_channels(gather_windows(raw, starts[pick], h))
+            cond = condition(windows, generator).to(dev, torch.float32)
+            mask = rand(x.shape[0], generator, device=dev) >= self.config.cond_dropout
+        loss = edm_loss(self.denoiser, x, self.config.loss, cond=cond, cond_mask=mask,
+                        generator=generator)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if self.config.grad_clip is not None:
+            torch.nn.utils.clip_grad_norm_(self.denoiser.parameters(), self.config.grad_clip)
+        self.optimizer.step()
+        self.ema.update_parameters(self.denoiser)
+        self.step += 1
+        return float(loss.detach())
 
     # ------------------------------------------------------------------ sampling
     @torch.no_grad()
@@ -331,7 +473,11 @@ class TrajectoryDiffusion(torch.nn.Module):
         use_ema: bool = True,
         normalized: bool = False,
     ) -> torch.Tensor:
-        """Sample ``[n, C, H]`` trajectories (original units unless ``normalized``)."""
+        """Sample ``[n, C, H]`` trajectories (original units unless ``normalized``).
+
+        ``generator`` may live on the CPU for a CUDA model: latents and churn noise are drawn
+        on the generator's device and moved, so a seed gives the same noise on every device.
+        """
         if n < 1:
             raise ValueError(f"n must be >= 1, got {n}")
         if not bool(self.normalizer.fitted):
@@ -344,6 +490,8 @@ class TrajectoryDiffusion(torch.nn.Module):
                 cond = cond.expand(n, -1)
             if cond.shape != (n, self.config.cond_dim):
                 raise ValueError(f"cond must be [{n}, {self.config.cond_dim}], got {list(cond.shape)}")
+            if not bool(torch.isfinite(cond).all()):
+                raise ValueError("cond has NaN/inf values; pass a finite condition")
         s = self.config.sampler
         sigmas = karras_sigmas(s.num_steps, s.sigma_min, s.sigma_max, s.rho)
         net = self.ema.module if use_ema else self.denoiser
@@ -356,7 +504,7 @@ class TrajectoryDiffusion(torch.nn.Module):
                 den = CFGDenoiser(net, cond[lo : lo + b], cfg_scale)
             else:
                 den = net
-            latents = torch.randn((b, c, h), generator=generator, device=self.device)
+            latents = randn((b, c, h), generator, device=self.device)
             z = heun_sampler(den, latents, sigmas, S_churn=s.S_churn, S_min=s.S_min,
                              S_max=s.S_max, S_noise=s.S_noise, generator=generator, step_hook=hook)
             out.append(z if normalized else self.normalizer.inverse(z))
@@ -377,6 +525,8 @@ class TrajectoryDiffusion(torch.nn.Module):
 
     # ------------------------------------------------------------------ checkpoints
     def state(self) -> dict:
+        """Everything needed to rebuild the model and resume its fit bit for bit."""
+        gen = self.generator
         return {
             "format": CHECKPOINT_FORMAT,
             "layout": self.layout.to_dict(),
@@ -386,37 +536,134 @@ class TrajectoryDiffusion(torch.nn.Module):
             "normalizer": self.normalizer.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "step": self.step,
+            "fit_target": self._fit_target,
+            "generator": None if gen is None else gen.get_state(),
+            "generator_device": None if gen is None else str(gen.device),
         }
 
     def save(self, path: str | os.PathLike) -> None:
-        """Write weights, EMA, normaliser, optimiser, layout, config and step to one file, atomically."""
+        """Write weights, EMA, normaliser, optimiser, layout, config, step and the training
+        generator's state to one file, atomically (a crash never leaves a partial file)."""
         atomic_save(self.state(), path)
 
     @classmethod
-    def load(cls, path: str | os.PathLike, map_location=None) -> "TrajectoryDiffusion":
-        """Rebuild a model saved with :meth:`save`."""
-        state = load_checkpoint(path, map_location)
-        for key in ("layout", "config", "denoiser", "ema", "normalizer"):
-            if key not in state:
-                raise ValueError(f"checkpoint {os.fspath(path)!r} is not a TrajectoryDiffusion "
-                                 f"checkpoint (missing {key!r})")
-        model = cls(TrajectoryLayout(**state["layout"]), DiffusionConfig.from_dict(state["config"]))
+    def load(cls, path: str | os.PathLike, map_location=None,
+             device: str | torch.device | None = None) -> "TrajectoryDiffusion":
+        """Rebuild a model saved with :meth:`save`.
+
+        Args:
+            path: the checkpoint.
+            map_location: passed to ``torch.load`` (default: the CPU).
+            device: where the rebuilt model lives (default CPU).
+
+        Raises:
+            FileNotFoundError: no file at ``path``.
+            ValueError: a truncated/corrupt file, or not a ``TrajectoryDiffusion`` checkpoint.
+        """
+        state = load_checkpoint(path, map_location if map_location is not None else "cpu")
+        _require_model_checkpoint(state, path)
+        try:
+            config = DiffusionConfig.from_dict(state["config"])
+            layout = TrajectoryLayout(**state["layout"])
+        except (TypeError, ValueError) as err:
+            raise ValueError(f"checkpoint {os.fspath(path)!r} has an invalid config/layout: {err}") from err
+        model = cls(layout, config, device=device)
         model.load_state(state)
+        model.generator = _restore_generator(state, None)
         return model
 
     def load_state(self, state: dict) -> None:
-        """Load a :meth:`state` dict into this model; a mismatching layout raises ``ValueError``."""
+        """Load a :meth:`state` dict into this model.
+
+        Raises:
+            ValueError: the checkpoint's layout (agents, channels, bounds) or architecture
+                (``horizon``, ``unet``, ``cond_dim``, ``num_knots``) differs from this model's.
+        """
         if state.get("layout") != self.layout.to_dict():
             raise ValueError(
                 f"checkpoint layout {state.get('layout')} does not match this model's layout "
-                f"{self.layout.to_dict()}"
+                f"{self.layout.to_dict()}; load it with TrajectoryDiffusion.load(path) instead"
             )
-        self.denoiser.load_state_dict(state["denoiser"])
-        self.ema.load_state_dict(state["ema"])
-        self.normalizer.load_state_dict(state["normalizer"])
-        if "optimizer" in state:
-            self.optimizer.load_state_dict(state["optimizer"])
+        ours, theirs = self.config.to_dict(), state.get("config") or {}
+        diff = [k for k in ARCHITECTURE_KEYS if k in theirs and _normal(theirs[k]) != _normal(ours[k])]
+        if diff:
+            detail = "; ".join(f"{k}: checkpoint {theirs[k]}, model {ours[k]}" for k in diff)
+            raise ValueError(
+                f"checkpoint config differs from this model's in {diff} ({detail}); load it with "
+                "TrajectoryDiffusion.load(path) or build the model with the checkpoint's config"
+            )
+        try:
+            self.denoiser.load_state_dict(state["denoiser"])
+            self.ema.load_state_dict(state["ema"])
+            self.normalizer.load_state_dict(state["normalizer"])
+            if state.get("optimizer") is not None:
+                self.optimizer.load_state_dict(state["optimizer"])
+        except (RuntimeError, KeyError, ValueError) as err:
+            raise ValueError(f"checkpoint weights do not fit this model: {err}") from err
         self.step = int(state.get("step", 0))
+        self._fit_target = state.get("fit_target")
+
+
+def _normal(v):
+    """Config values compared across checkpoints: tuples and lists alike."""
+    if isinstance(v, dict):
+        return {k: _normal(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_normal(x) for x in v]
+    return v
+
+
+def _require_model_checkpoint(state: dict, path) -> None:
+    fmt = state.get("format")
+    if fmt is not None and not (isinstance(fmt, int) and 1 <= fmt <= CHECKPOINT_FORMAT):
+        raise ValueError(
+            f"checkpoint {os.fspath(path)!r} has format {fmt!r}; this version reads formats 1 to "
+            f"{CHECKPOINT_FORMAT} (upgrade torchrl_coda)"
+        )
+    for key in ("layout", "config", "denoiser", "ema", "normalizer"):
+        if key not in state:
+            raise ValueError(f"checkpoint {os.fspath(path)!r} is not a TrajectoryDiffusion "
+                             f"checkpoint (missing {key!r})")
+
+
+def _restore_generator(state: dict, generator: torch.Generator | None) -> torch.Generator | None:
+    """Put a checkpoint's generator state into ``generator`` (or a new generator)."""
+    saved = state.get("generator")
+    if saved is None:
+        return generator
+    try:
+        if generator is None:
+            generator = torch.Generator(device=state.get("generator_device") or "cpu")
+        generator.set_state(saved)
+    except RuntimeError as err:
+        raise ValueError(
+            f"the checkpoint's training generator ({state.get('generator_device')}) cannot be "
+            f"restored here: {err}; pass a generator on "
+            f"{state.get('generator_device')} or none"
+        ) from err
+    return generator
+
+
+def _install_deferring_handlers(pending: list[int]) -> dict:
+    """Make SIGINT/SIGTERM append to ``pending`` instead of acting; returns the old handlers.
+
+    Only in the main thread (Python allows handlers nowhere else), and never for a signal that
+    is ignored or whose handler was not installed from Python.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return {}
+
+    def defer(signum, frame):
+        pending.append(signum)
+
+    previous = {}
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        old = signal.getsignal(sig)
+        if old is None or old is signal.SIG_IGN:
+            continue
+        previous[sig] = old
+        signal.signal(sig, defer)
+    return previous
 
 
 def atomic_save(obj, path: str | os.PathLike) -> None:

@@ -13,6 +13,8 @@ from typing import Callable, Protocol
 
 import torch
 
+from torchrl_coda.utils import randn
+
 Denoiser = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
 
@@ -84,7 +86,8 @@ def heun_sampler(
         latents: standard-normal noise ``[B, C, H]``; the start is ``latents * sigmas[0]``.
         sigmas: the schedule ``[N + 1]`` ending in 0 (see :func:`karras_sigmas`).
         S_churn, S_min, S_max, S_noise: EDM stochasticity parameters.
-        generator: source of the churn noise (same generator state => same samples).
+        generator: source of the churn noise (same generator state => same samples); the
+            noise is drawn on the generator's device and moved to ``latents``' device.
         step_hook: optional guidance (see :class:`StepHook`).
 
     Returns:
@@ -102,7 +105,7 @@ def heun_sampler(
         gamma = gamma_max if S_min <= sigma <= S_max else 0.0
         sigma_hat = sigma * (1.0 + gamma)
         if gamma > 0:
-            eps = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+            eps = randn(x.shape, generator, device=x.device, dtype=x.dtype)
             x_hat = x + math.sqrt(sigma_hat**2 - sigma**2) * S_noise * eps
         else:
             x_hat = x

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import torch
 
+from torchrl_coda.utils import randn
+
 
 def karras_sigmas(
     num_steps: int = 40,
@@ -62,10 +64,10 @@ def sample_training_sigma(
         P_std: std of ``ln sigma``.
         sigma_min: lower clip.
         sigma_max: upper clip.
-        generator: source of randomness.
+        generator: source of randomness (drawn on its own device, then moved to ``device``).
 
     Returns:
         Tensor of noise levels with the given shape.
     """
-    ln_sigma = torch.randn(shape, generator=generator, device=device, dtype=dtype) * P_std + P_mean
+    ln_sigma = randn(shape, generator, device=device, dtype=dtype) * P_std + P_mean
     return ln_sigma.exp().clamp(sigma_min, sigma_max)
