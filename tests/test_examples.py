@@ -1,0 +1,28 @@
+"""Smoke runs of the example scripts with tiny settings."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_torchrl_dropin_quick(tmp_path):
+    out = tmp_path / "dropin.json"
+    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "examples" / "torchrl_dropin.py"), "--quick", "--out", str(out)],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(out.read_text())
+    assert result["coda"] is True
+    q, a = result["losses"]["qvalue"], result["losses"]["actor"]
+    assert len(q) == len(a) == result["config"]["updates"]
+    assert all(math.isfinite(v) for v in q + a)
+    assert result["synthetic_fraction_mean"] == result["config"]["ratio"]  # round(ratio * B) windows
+    assert result["timings_s"]["train"] > 0 and result["timings_s"]["updates_per_s"] > 0
+    assert "eval_return_mean" not in result  # --quick skips the evaluation
