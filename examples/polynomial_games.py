@@ -203,6 +203,7 @@ def run_one(game, method, data, models, cfg: Config, seed: int) -> dict:
 
 def run_game(name: str, cfg: Config) -> dict:
     torch.set_num_threads(1)
+    torch.manual_seed(cfg.seed)  # the diffusion models' initial weights come from the global RNG
     game = make_game(name)
     gen = torch.Generator().manual_seed(cfg.seed)
     data = make_polynomial_dataset(game, PolynomialDatasetConfig(behaviour=cfg.behaviour, size=cfg.dataset_size), gen)
