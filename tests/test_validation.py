@@ -154,9 +154,15 @@ def test_fit_arguments(model):
         model.fit(steps=-1, progress=False)
     with pytest.raises(ValueError, match=r"needs condition=.*cond_dim = 0"):
         model.fit(steps=1, condition=lambda w, g: torch.zeros(w.shape[0], 1), progress=False)
+    with pytest.raises(ValueError, match=r"checkpoint_every must be >= 1"):
+        model.fit(steps=1, checkpoint_every=0, progress=False)
     fresh = TrajectoryDiffusion(model.layout, tiny())
     with pytest.raises(ValueError, match=r"fit\(\) needs data the first time"):
         fresh.fit(steps=1, progress=False)
+    with pytest.raises(RuntimeError, match=r"the model has no fitted normaliser: fit\(\) or load\(\) it first"):
+        fresh.sample(2)
+    with pytest.raises(ValueError, match=r"n must be >= 1, got 0"):
+        model.sample(0)
 
 
 # ----------------------------------------------------------------------------- CODATransform
