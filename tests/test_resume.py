@@ -13,8 +13,8 @@ import torch
 
 from helpers import random_episodes
 from torchrl_coda.diffusion.model import DiffusionConfig, TrajectoryDiffusion, load_checkpoint
-from torchrl_coda.diffusion.sampler import HeunSamplerConfig
-from torchrl_coda.diffusion.unet1d import UNet1DConfig
+from torchrl_coda.diffusion.sampler import HeunSamplerConfig  # noqa: F401 (used by CONFIG)
+from torchrl_coda.diffusion.unet1d import UNet1DConfig  # noqa: F401 (used by CONFIG)
 
 TESTS = Path(__file__).resolve().parent
 CONFIG = "dict(horizon=4, unet=UNet1DConfig(dim=8), batch_size=8, num_knots=16, lr=1e-2, sampler=HeunSamplerConfig(num_steps=3))"

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import pytest
 import torch
-from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.modules import ProbabilisticActor, TanhNormal
@@ -357,4 +356,3 @@ def test_layout_check_directly():
         TrajectoryLayout(n_agents=0, obs_dim=1, action_dim=1)
     with pytest.raises(ValueError, match=r"action bounds must satisfy low < high"):
         TrajectoryLayout(n_agents=1, obs_dim=1, action_dim=1, action_low=1.0, action_high=-1.0)
-    assert isinstance(TensorDict, type)
