@@ -27,7 +27,6 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from torchrl_coda import DiffusionConfig, PolicyGuidance, TrajectoryDiffusion, TrajectoryLayout
-from torchrl_coda.diffusion.schedule import karras_sigmas
 from torchrl_coda.modules import GRUActor, GRUActorConfig
 
 
@@ -81,7 +80,6 @@ def main() -> dict:
         net(x, sigma)
     flops_forward = counter.get_total_flops()
     calls = 2 * config.sampler.num_steps - 1
-    sigmas = karras_sigmas(config.sampler.num_steps)
 
     def bare():
         with torch.no_grad():

@@ -32,11 +32,10 @@ def test_gru_actor_sequence_equals_steps_and_resets():
     act2 = actor(TensorDict({("agent", "observation"): obs2, "is_init": is_init}, [4, 20]))["agent", "action"]
     torch.testing.assert_close(act2[:, 7:], act[:, 7:])
     actor.set_recurrent_mode(False)
-    step = TensorDict({("agent", "observation"): obs[:, 0]}, [4])
-    outs = []
+    outs, h = [], None
     for t in range(20):
         step = TensorDict({("agent", "observation"): obs[:, t], "is_init": is_init[:, t]}, [4])
-        if t:
+        if h is not None:
             step["agent", "rhs"] = h
         actor(step)
         h = step["next", "agent", "rhs"]

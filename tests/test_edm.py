@@ -1,6 +1,5 @@
 """EDM pieces: schedule, preconditioning, loss, sampler (DESIGN §4)."""
 
-import math
 
 import pytest
 import torch

@@ -22,3 +22,22 @@ from torchrl_coda.envs.mamujoco import (  # noqa: E402
     MaMuJoCoConfig,
     make_mamujoco_env,
 )
+
+__all__ = [
+    "ConsistentInfoWrapper",
+    "EpisodeSeedWrapper",
+    "MaMuJoCoConfig",
+    "PolynomialGame",
+    "PolynomialGameConfig",
+    "PolynomialGameEnv",
+    "SCENARIOS",
+    "brud_field_multiplication",
+    "brud_fixed_point_twin_peaks",
+    "brud_gradient",
+    "joint_gradient",
+    "make_game",
+    "make_mamujoco_env",
+    "make_polynomial_env",
+    "multiplication_reward",
+    "twin_peaks_reward",
+]

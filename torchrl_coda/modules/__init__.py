@@ -14,3 +14,16 @@ from torchrl_coda.modules.critics import (  # noqa: E402
     CentralisedStateValue,
     KnownRewardCritic,
 )
+
+__all__ = [
+    "AgentGRUCell",
+    "AgentLinear",
+    "BiasActor",
+    "BiasActorConfig",
+    "CentralisedCritic",
+    "CentralisedCriticConfig",
+    "CentralisedStateValue",
+    "GRUActor",
+    "GRUActorConfig",
+    "KnownRewardCritic",
+]

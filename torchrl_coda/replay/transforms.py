@@ -23,7 +23,6 @@ in the buffer's ``state_dict`` (which holds the pool and the counters instead).
 
 from __future__ import annotations
 
-import math
 from typing import Callable
 
 import torch
@@ -33,7 +32,7 @@ from torchrl.envs.transforms import Transform
 from torchrl_coda.data.keys import SYNTHETIC
 from torchrl_coda.diffusion.guidance import PolicyGuidance
 from torchrl_coda.diffusion.model import TrajectoryDiffusion
-from torchrl_coda.replay.synthetic import SyntheticConfig, SyntheticSource, valid_transitions
+from torchrl_coda.replay.synthetic import SyntheticConfig, SyntheticSource, conform_to, valid_transitions
 
 
 def _check_common_shapes(batch: TensorDictBase, rows: TensorDictBase) -> None:
@@ -166,15 +165,9 @@ class CODATransform(Transform):
         rows = pool[pick]
         if dev is not None:
             rows = rows.to(dev)
-        fill = out[pos].clone()
-        _check_common_shapes(fill, rows)
-        for key in fill.keys(True, True):
-            if key in rows.keys(True, True):
-                fill.set_(key, rows.get(key).to(fill.get(key).dtype).expand_as(fill.get(key)))
-            elif key == "index" or (isinstance(key, tuple) and key[-1] == "index"):
-                fill.get(key).fill_(-1)
-            else:
-                fill.get(key).zero_()
+        replaced = out[pos]
+        _check_common_shapes(replaced, rows)
+        fill = conform_to(rows, replaced)  # the batch's keys; zeros where the model has none
         fill.get(SYNTHETIC).fill_(True)
         out[pos] = fill
         return out
