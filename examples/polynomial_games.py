@@ -68,7 +68,7 @@ class Config:
     refresh_every: int = 10  # learner updates between regenerations
     num_synthetic: int = 256  # trajectories per regeneration
     ratio: float = 1.0  # alpha: synthetic fraction of each batch
-    guidance_scale: float = 1.0
+    guidance_scale: float = 2.0  # lambda; the action block has only 2 dims here
     cfg_scale: float = 1.0  # paper: 1.0
     cond_noise: float = 0.1  # y ~ N(a, s^2) for the policy-conditioned CFG model
     return_quantile: float = 0.9
@@ -265,8 +265,7 @@ def plot(results: dict, out: str) -> list[str]:
                                      color=colours[method], alpha=0.15)
         for opt in game.optima:
             axes[1].plot(*opt, "*", color="white", ms=12, mec="k")
-        axes[1].set_title("policy paths (start at (-0.64, 0.65))")
-        axes[1].legend(fontsize=7, loc="lower left")
+        axes[1].set_title("policy paths from (-0.64, 0.65); stars: optima")
         axes[2].axhline(game.optimal_return, ls="--", color="k", lw=0.8, label="optimum")
         axes[2].set_xlabel("update"), axes[2].set_ylabel("R(theta)"), axes[2].set_title("return")
         axes[2].legend(fontsize=7)
