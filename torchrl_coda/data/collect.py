@@ -45,6 +45,7 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm.auto import tqdm
 
+from torchrl_coda.checkpoint import atomic_save
 from torchrl_coda.data.behaviour import MATD3, MATD3Config
 from torchrl_coda.data.keys import GROUP
 from torchrl_coda.data.vault import EPISODE, episode_returns, transitions_to_leaves, write_vault
@@ -148,12 +149,6 @@ def _set_rng_state(state: dict) -> None:
     torch.set_rng_state(state["torch"])
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])
-
-
-def _atomic_save(obj, path: Path) -> None:
-    tmp = path.with_name(path.name + f".tmp-{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 def _rollout_episodes(env, policy, n_episodes: int) -> TensorDict:
@@ -276,13 +271,13 @@ def _train(cfg: CollectConfig, state: dict | None, ckpt: Path, log) -> dict | No
         state["wall_s"] += time.perf_counter() - t0
         state.update(learner=learner.state_dict(), buffer=rb.state_dict(), rng=_rng_state(),
                      debt=debt, config=cfg.signature(), phase="train")
-        _atomic_save(state, ckpt)
+        atomic_save(state, ckpt)
         if cfg.stop_after is not None and state["step"] >= cfg.stop_after and state["step"] < cfg.total_steps:
             bar.close()
             return None
     bar.close()
     state["phase"] = "datasets"
-    _atomic_save(state, ckpt)
+    atomic_save(state, ckpt)
     return state
 
 
