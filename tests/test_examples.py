@@ -26,3 +26,20 @@ def test_torchrl_dropin_quick(tmp_path):
     assert result["synthetic_fraction_mean"] == result["config"]["ratio"]  # round(ratio * B) windows
     assert result["timings_s"]["train"] > 0 and result["timings_s"]["updates_per_s"] > 0
     assert "eval_return_mean" not in result  # --quick skips the evaluation
+
+
+def test_mamujoco_steering_quick(tmp_path):
+    env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "examples" / "mamujoco_steering.py"), "--quick", "--out", str(tmp_path)],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=180,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads((tmp_path / "steering.json").read_text())
+    assert result["scales"] == [0.0, 1.0]
+    for name, r in result["log_likelihood"].items():
+        assert len(r["mean"]) == 2 and all(math.isfinite(v) for v in r["mean"])
+        # 16 trajectories x 20 steps x 6 action dims: at most the Gaussian's peak density
+        assert max(r["mean"]) <= -0.5 * 20 * 6 * math.log(2 * math.pi) + 1e-6, name
+    assert (tmp_path / "steering.png").stat().st_size > 10_000
+    assert (tmp_path / "diffusion.pt").exists()
