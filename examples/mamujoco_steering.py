@@ -18,7 +18,6 @@ Replay) when it exists, otherwise random-action rollouts of ``make_mamujoco_env`
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -33,6 +32,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from torchrl_coda import DiffusionConfig, PolicyGuidance, TrajectoryDiffusion
+from torchrl_coda.cli import config_from_args
 from torchrl_coda.data import load_vault
 from torchrl_coda.diffusion.guidance import policy_log_prob
 from torchrl_coda.diffusion.sampler import HeunSamplerConfig
@@ -179,18 +179,7 @@ def plot(report: dict, out: str) -> str:
 
 
 def parse_args(argv=None) -> Config:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in dataclasses.fields(Config):
-        name = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            p.add_argument(name, action="store_true", default=f.default)
-        elif str(f.type).startswith("tuple"):
-            p.add_argument(name, nargs="+", type=float, default=f.default)
-        else:
-            p.add_argument(name, type={"int": int, "float": float, "str": str}[str(f.type)], default=f.default)
-    kw = vars(p.parse_args(argv))
-    kw["scales"] = tuple(kw["scales"])
-    return Config(**kw)
+    return config_from_args(Config, argv, description=__doc__)
 
 
 if __name__ == "__main__":

@@ -21,7 +21,6 @@ what the run reached.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import math
@@ -31,14 +30,24 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
 
 import torch
-from tqdm.auto import tqdm
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from tqdm.auto import tqdm
 
-from torchrl_coda import CODATransform, DiffusionConfig, PolicyGuidance, TrajectoryDiffusion
+from torchrl_coda import (
+    CODATransform,
+    DiffusionConfig,
+    PolicyGuidance,
+    TrajectoryDiffusion,
+)
+from torchrl_coda.cli import config_from_args
 from torchrl_coda.data import PolynomialDatasetConfig, make_polynomial_dataset
 from torchrl_coda.diffusion.sampler import HeunSamplerConfig
 from torchrl_coda.diffusion.unet1d import UNet1DConfig
-from torchrl_coda.envs import brud_field_multiplication, brud_fixed_point_twin_peaks, make_game
+from torchrl_coda.envs import (
+    brud_field_multiplication,
+    brud_fixed_point_twin_peaks,
+    make_game,
+)
 from torchrl_coda.modules import BiasActor, KnownRewardCritic
 from torchrl_coda.objectives import MADDPGLoss
 from torchrl_coda.replay.synthetic import SyntheticConfig, SyntheticSource
@@ -320,24 +329,7 @@ def main(cfg: Config) -> dict:
 
 
 def parse_args(argv=None) -> Config:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    for f in dataclasses.fields(Config):
-        name = "--" + f.name.replace("_", "-")
-        if f.type in ("bool", bool):
-            p.add_argument(name, action="store_true", default=f.default)
-        elif str(f.type).startswith("tuple"):
-            p.add_argument(name, nargs="+", default=f.default)
-        else:
-            typ = {"int": int, "float": float, "str": str}[str(f.type)]
-            p.add_argument(name, type=typ, default=f.default)
-    args = p.parse_args(argv)
-    kw = vars(args)
-    kw["games"], kw["methods"] = tuple(kw["games"]), tuple(kw["methods"])
-    try:
-        resolve_device(kw["device"])
-        return Config(**kw)
-    except ValueError as err:
-        p.error(str(err))
+    return config_from_args(Config, argv, description=__doc__, check=lambda kw: resolve_device(kw["device"]))
 
 
 if __name__ == "__main__":
