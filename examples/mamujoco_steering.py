@@ -38,6 +38,7 @@ from torchrl_coda.diffusion.guidance import policy_log_prob
 from torchrl_coda.diffusion.sampler import HeunSamplerConfig
 from torchrl_coda.envs import make_mamujoco_env
 from torchrl_coda.modules import GRUActor, GRUActorConfig
+from torchrl_coda.utils import resolve_device
 
 REPO = Path(__file__).resolve().parents[1]
 VAULT = REPO.parent / "shared" / "datasets" / "mamujoco" / "2halfcheetah.vlt"
@@ -59,6 +60,7 @@ class Config:
     sampler_steps: int = 40
     random_episodes: int = 10  # fallback dataset when the vault is absent
     seed: int = 0
+    device: str = "cpu"  # where the model samples and the policies run ("cuda", "auto")
     out: str = "outputs/steering"
     quick: bool = False
 
@@ -102,7 +104,7 @@ def offline_data(cfg: Config):
 def surrogate_log_likelihood(windows, policy) -> torch.Tensor:
     """``[n]`` sum over horizon and agents of ``log N(a; mu(o), I)`` (the full Gaussian density)."""
     td = windows.select(("agent", "observation"), ("agent", "action")).clone()
-    is_init = torch.zeros(*td.shape, 1, dtype=torch.bool)
+    is_init = torch.zeros(*td.shape, 1, dtype=torch.bool, device=td.device)
     is_init[:, 0] = True  # each window is one sequence for the recurrent actor
     td.set("is_init", is_init)
     lp = policy_log_prob(policy, td, ("agent", "action"))  # [n, H]: -||a - mu(o)||^2 / 2
@@ -117,7 +119,7 @@ def main(cfg: Config) -> dict:
     t0 = time.perf_counter()
     model = TrajectoryDiffusion.from_data(data, DiffusionConfig(
         horizon=cfg.horizon, lr=cfg.lr, batch_size=cfg.batch_size,
-        sampler=HeunSamplerConfig(num_steps=cfg.sampler_steps)))
+        sampler=HeunSamplerConfig(num_steps=cfg.sampler_steps)), device=cfg.device)
     losses = model.fit(steps=cfg.diffusion_steps, generator=torch.Generator().manual_seed(cfg.seed))
     fit_seconds = time.perf_counter() - t0
     model.save(os.path.join(cfg.out, "diffusion.pt"))
@@ -126,6 +128,7 @@ def main(cfg: Config) -> dict:
     behaviour = behaviour_policy(Path(cfg.vault) / "policies")
     if behaviour is not None:
         policies["behaviour"] = behaviour
+    policies = {name: p.to(model.device) for name, p in policies.items()}
     results = {name: {"mean": [], "stderr": [], "per_seed": []} for name in policies}
     runs = [(name, lam) for name in policies for lam in cfg.scales]
     for name, lam in tqdm(runs, desc="lambda sweep"):
@@ -179,7 +182,7 @@ def plot(report: dict, out: str) -> str:
 
 
 def parse_args(argv=None) -> Config:
-    return config_from_args(Config, argv, description=__doc__)
+    return config_from_args(Config, argv, description=__doc__, check=lambda kw: resolve_device(kw["device"]))
 
 
 if __name__ == "__main__":

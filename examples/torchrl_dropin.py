@@ -32,15 +32,21 @@ from torchrl.envs.utils import step_mdp
 from torchrl.objectives import SoftUpdate
 from tqdm.auto import tqdm
 
-from torchrl_coda.data import VaultDataset
-from torchrl_coda.envs import make_mamujoco_env
-from torchrl_coda.modules import CentralisedCritic, CentralisedCriticConfig, GRUActor, GRUActorConfig
-from torchrl_coda.objectives import MADDPGBCLoss
-
 # --- CODA ---
 from torchrl_coda import CODATransform, DiffusionConfig, TrajectoryDiffusion
+from torchrl_coda.data import VaultDataset
 from torchrl_coda.diffusion.sampler import HeunSamplerConfig
 from torchrl_coda.diffusion.unet1d import UNet1DConfig
+from torchrl_coda.envs import make_mamujoco_env
+from torchrl_coda.modules import (
+    CentralisedCritic,
+    CentralisedCriticConfig,
+    GRUActor,
+    GRUActorConfig,
+)
+from torchrl_coda.objectives import MADDPGBCLoss
+from torchrl_coda.utils import resolve_device
+
 # --- CODA ---
 
 REPO = Path(__file__).resolve().parents[1]
@@ -70,6 +76,7 @@ class Config:
     random_episodes: int = 20  # fallback dataset when the vault is absent
     random_episode_len: int = 200
     seed: int = 0
+    device: str = "cpu"  # learner and diffusion model ("cuda", "auto"); the buffer stays on CPU
 
     @classmethod
     def quick(cls, **kw) -> "Config":
@@ -137,6 +144,8 @@ def main(cfg: Config, out: str | None) -> dict:
 
     actor = GRUActor(GRUActorConfig(n_agents, obs_dim, act_dim))
     critic = CentralisedCritic(CentralisedCriticConfig(state_dim, n_agents, act_dim))
+    device = resolve_device(cfg.device)
+    actor, critic = actor.to(device), critic.to(device)
     loss = MADDPGBCLoss(actor, critic)
     opt_critic = torch.optim.Adam(list(loss.qvalue_network_params.values(True, True)), lr=cfg.lr)
     opt_actor = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
@@ -148,7 +157,7 @@ def main(cfg: Config, out: str | None) -> dict:
         t1 = time.perf_counter()
         model = TrajectoryDiffusion.from_data(data, DiffusionConfig(
             horizon=cfg.seq_len + 1, unet=UNet1DConfig(dim=cfg.diffusion_width),
-            sampler=HeunSamplerConfig(num_steps=cfg.sampler_steps)))
+            sampler=HeunSamplerConfig(num_steps=cfg.sampler_steps)), device=device)
         model.fit(steps=cfg.diffusion_steps, generator=torch.Generator().manual_seed(cfg.seed))
         data.append_transform(CODATransform(model, actor, ratio=cfg.ratio, refresh_every=cfg.refresh_every,
                                             num_trajectories=cfg.num_trajectories,
@@ -161,7 +170,7 @@ def main(cfg: Config, out: str | None) -> dict:
     t2 = time.perf_counter()
     bar = tqdm(range(cfg.updates), desc="MADDPG+BC" + (" + CODA" if cfg.coda else ""))
     for step in bar:
-        batch = data.sample()
+        batch = data.sample().to(device)
         out_td = loss(batch)
         opt_critic.zero_grad(set_to_none=True)
         opt_actor.zero_grad(set_to_none=True)
@@ -188,7 +197,7 @@ def main(cfg: Config, out: str | None) -> dict:
     }
     if cfg.eval_episodes > 0:
         t3 = time.perf_counter()
-        returns = evaluate(actor, cfg.eval_episodes, cfg.seed + 1000)
+        returns = evaluate(actor.cpu(), cfg.eval_episodes, cfg.seed + 1000)
         result["eval_returns"] = returns
         result["eval_return_mean"] = sum(returns) / len(returns)
         result["timings_s"]["eval"] = time.perf_counter() - t3
@@ -214,6 +223,10 @@ def parse_args(argv=None) -> tuple[Config, str | None]:
     overrides = {k: v for k, v in vars(args).items() if k in Config.__dataclass_fields__ and v is not None}
     overrides["coda"] = not args.no_coda
     cfg = Config.quick(**overrides) if args.quick else Config(**overrides)
+    try:
+        resolve_device(cfg.device)  # fail before any work if e.g. CUDA is absent
+    except ValueError as err:
+        p.error(str(err))
     return cfg, args.out
 
 
