@@ -219,6 +219,13 @@ class PolicyGuidance:
             td.set("is_init", is_init)
         return td
 
+    def _reads_state(self, layout: TrajectoryLayout) -> bool:
+        """Whether the policy needs the global state (a custom ``log_prob`` always gets it)."""
+        if not layout.state_dim:
+            return False
+        in_keys = getattr(self.policy, "in_keys", None)
+        return self.log_prob is not None or in_keys is None or layout.keys.state in in_keys
+
     def gradient(self, denoised: torch.Tensor, layout: TrajectoryLayout, normalizer: CDFNormalizer) -> torch.Tensor:
         """``g = grad_{z_a} sum_t sum_i log pi_i(a_bar | o_bar)`` at the denoised estimate, ``[B, A_all, H]``.
 
@@ -229,7 +236,7 @@ class PolicyGuidance:
         acts, obs_sl, st_sl = layout.action_channels, layout.slice("observation"), layout.slice("state")
         z = denoised.detach()
         obs = normalizer.inverse(z[:, obs_sl], obs_sl)
-        state = normalizer.inverse(z[:, st_sl], st_sl) if layout.state_dim else None
+        state = normalizer.inverse(z[:, st_sl], st_sl) if self._reads_state(layout) else None
         with torch.enable_grad():
             z_act = z[:, acts].clone().requires_grad_(True)
             act = normalizer.inverse(z_act, acts)
