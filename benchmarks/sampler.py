@@ -54,7 +54,7 @@ def best_of(fn, repeats: int) -> float:
 def main() -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--n", type=int, default=1000, help="trajectories per run")
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--threads", type=int, default=torch.get_num_threads())
     p.add_argument("--out", default="benchmarks/results/sampler.json")
     args = p.parse_args()
@@ -99,9 +99,12 @@ def main() -> dict:
     flops_guidance_step = counter.get_total_flops()
 
     unguided()  # warm-up
-    t_bare = best_of(bare, args.repeats)
-    t_unguided = best_of(unguided, args.repeats)
-    t_guided = best_of(guided, args.repeats)
+    # interleaved repeats, best of each: slow phases of a shared machine hit all three alike
+    times = {"bare": [], "unguided": [], "guided": []}
+    for _ in range(args.repeats):
+        for name, fn in (("bare", bare), ("unguided", unguided), ("guided", guided)):
+            times[name].append(best_of(fn, 1))
+    t_bare, t_unguided, t_guided = (min(times[k]) for k in ("bare", "unguided", "guided"))
     rate = matmul_rate()
     floor_unguided = flops_forward * calls / rate
     floor_guided = (flops_forward * calls + flops_guidance_step * (config.sampler.num_steps - 1)) / rate
@@ -116,6 +119,7 @@ def main() -> dict:
         "flops_guidance_per_step": flops_guidance_step,
         "matmul_flops_per_s": rate,
         "seconds": {"bare_forwards": t_bare, "unguided": t_unguided, "guided": t_guided},
+        "all_seconds": times,
         "compute_floor_seconds": {"unguided": floor_unguided, "guided": floor_guided},
         "ratios": {
             "sampler_over_bare": t_unguided / t_bare,

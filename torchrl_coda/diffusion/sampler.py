@@ -104,18 +104,19 @@ def heun_sampler(
         sigma, sigma_next = sigma_list[n], sigma_list[n + 1]
         gamma = gamma_max if S_min <= sigma <= S_max else 0.0
         sigma_hat = sigma * (1.0 + gamma)
-        if gamma > 0:
+        if gamma > 0:  # churn: x_hat = x + sqrt(sigma_hat^2 - sigma^2) S_noise eps
             eps = randn(x.shape, generator, device=x.device, dtype=x.dtype)
-            x_hat = x + math.sqrt(sigma_hat**2 - sigma**2) * S_noise * eps
+            x_hat = torch.add(x, eps, alpha=math.sqrt(sigma_hat**2 - sigma**2) * S_noise)
         else:
             x_hat = x
         sigma_hat_t = x.new_full((batch,), sigma_hat)
         denoised = denoiser(x_hat, sigma_hat_t)
-        d = (x_hat - denoised) / sigma_hat
+        d = torch.sub(x_hat, denoised).div_(sigma_hat)  # d = (x_hat - x_bar) / sigma_hat
         if step_hook is not None:
             x_hat = step_hook(x_hat, denoised, sigma_hat_t, n, num_steps)
-        x = x_hat + (sigma_next - sigma_hat) * d
-        if sigma_next != 0.0:
-            d_prime = (x - denoiser(x, x.new_full((batch,), sigma_next))) / sigma_next
-            x = x_hat + (sigma_next - sigma_hat) * (0.5 * d + 0.5 * d_prime)
+        h = sigma_next - sigma_hat
+        x = torch.add(x_hat, d, alpha=h)  # Euler step
+        if sigma_next != 0.0:  # Heun: average d with d' = (x - D(x; sigma_next)) / sigma_next
+            d_prime = torch.sub(x, denoiser(x, x.new_full((batch,), sigma_next))).div_(sigma_next)
+            x = torch.add(x_hat, d.add_(d_prime), alpha=0.5 * h)
     return x
