@@ -13,6 +13,7 @@ from typing import Callable
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModuleBase
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 
 from torchrl_coda.data.normalization import CDFNormalizer
 from torchrl_coda.data.trajectories import TrajectoryLayout
@@ -66,8 +67,9 @@ def policy_log_prob(
 ) -> torch.Tensor:
     """``sum_i log pi_i(a^i | o^i)`` per time step, ``[B, H]``.
 
-    Deterministic actors (any module that writes ``action_key``) use the Gaussian surrogate
-    ``N(a; mu(o), surrogate_std^2)`` up to its constant; TorchRL ``ProbabilisticActor``s use
+    Deterministic actors (any module that writes ``action_key``; run under TorchRL's
+    ``ExplorationType.DETERMINISTIC`` so exploration modules add no noise) use the Gaussian
+    surrogate ``N(a; mu(o), surrogate_std^2)`` up to its constant; TorchRL ``ProbabilisticActor``s use
     ``get_dist(td).log_prob(a)`` with ``a`` clamped just inside ``[low, high]`` (TanhNormal's
     support is open). The policy's own outputs are computed without grad: only the
     dependence on the action in ``td`` is differentiated.
@@ -102,8 +104,8 @@ def policy_log_prob(
         lp = dist.log_prob(action.clamp(low + eps, high - eps))
         # TanhNormal / Independent give [B, H, N]; elementwise distributions give [B, H, N, A]
         return lp.reshape(*td.batch_size, -1).sum(-1)
-    with torch.no_grad():
-        mean = policy(inputs.clone(False)).get(action_key)
+    with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+        mean = policy(inputs.clone(False)).get(action_key)  # exploration noise off: mu(o)
     if mean.shape != action.shape:
         raise ValueError(
             f"policy output {action_key!r} has shape {list(mean.shape)}, the trajectories' "
