@@ -7,15 +7,22 @@ then a few updates on fresh augmented batches stay finite.
 """
 
 import torch
-from tensordict.nn import NormalParamExtractor, TensorDictModule
+from helpers import tanh_normal_actor
+from tensordict.nn import TensorDictModule
+from tiny_models import mamujoco_model
 from torch import nn
 from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
-from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
+from torchrl.modules import MultiAgentMLP
 from torchrl.objectives import IQLLoss, SoftUpdate, TD3BCLoss
 
-from tiny_models import mamujoco_model
 from torchrl_coda import CODATransform
-from torchrl_coda.modules import CentralisedCritic, CentralisedCriticConfig, CentralisedStateValue, GRUActor, GRUActorConfig
+from torchrl_coda.modules import (
+    CentralisedCritic,
+    CentralisedCriticConfig,
+    CentralisedStateValue,
+    GRUActor,
+    GRUActorConfig,
+)
 from torchrl_coda.objectives import MADDPGBCLoss, PassThrough, make_target_updater
 
 S, N, O, A = 17, 2, 12, 3
@@ -110,14 +117,7 @@ def test_td3bc_on_augmented_transitions():
 
 def test_iql_tanh_normal_on_augmented_transitions():
     torch.manual_seed(0)
-    net = nn.Sequential(
-        MultiAgentMLP(O, 2 * A, n_agents=N, centralised=False, share_params=True, depth=2, num_cells=64),
-        NormalParamExtractor(),
-    )
-    policy = TensorDictModule(net, in_keys=[("agent", "observation")], out_keys=[("agent", "loc"), ("agent", "scale")])
-    actor = ProbabilisticActor(policy, in_keys=[("agent", "loc"), ("agent", "scale")], out_keys=[("agent", "action")],
-                               distribution_class=TanhNormal, distribution_kwargs={"low": -1.0, "high": 1.0},
-                               return_log_prob=False)
+    actor = tanh_normal_actor(N, O, A)
     critic = CentralisedCritic(CentralisedCriticConfig(S, N, A))
     value = CentralisedStateValue(S, N)
     loss = IQLLoss(PassThrough(actor, ["state"]), critic, value, loss_function="l2")

@@ -1,35 +1,16 @@
 import pytest
 import torch
-from tensordict import TensorDict
+from helpers import mamujoco_batch
 
-from torchrl_coda.modules import CentralisedCritic, CentralisedCriticConfig, GRUActor, GRUActorConfig
+from torchrl_coda.modules import (
+    CentralisedCritic,
+    CentralisedCriticConfig,
+    GRUActor,
+    GRUActorConfig,
+)
 from torchrl_coda.objectives import MADDPGBCConfig, MADDPGBCLoss, make_target_updater
 
 B, T, S, N, O, A = 8, 20, 17, 2, 12, 3
-
-
-def mamujoco_batch(seed=0, terminated=False, truncated=False):
-    g = torch.Generator().manual_seed(seed)
-    f = torch.zeros(B, T, N, 1, dtype=torch.bool)
-    term = f | terminated
-    trunc = f | truncated
-    return TensorDict(
-        {
-            "state": torch.randn(B, T, S, generator=g),
-            ("agent", "observation"): torch.randn(B, T, N, O, generator=g),
-            ("agent", "action"): torch.rand(B, T, N, A, generator=g) * 2 - 1,
-            ("next", "state"): torch.randn(B, T, S, generator=g),
-            ("next", "agent", "observation"): torch.randn(B, T, N, O, generator=g),
-            ("next", "agent", "reward"): torch.randn(B, T, 1, 1, generator=g).expand(B, T, N, 1).clone(),
-            ("next", "agent", "done"): term | trunc,
-            ("next", "agent", "terminated"): term,
-            ("next", "agent", "truncated"): trunc,
-            ("next", "done"): (term | trunc)[..., 0, :].clone(),
-            ("next", "terminated"): term[..., 0, :].clone(),
-            ("next", "truncated"): trunc[..., 0, :].clone(),
-        },
-        [B, T],
-    )
 
 
 def make(update="brud", seed=0):

@@ -7,38 +7,19 @@ We wrap the actor in :class:`torchrl_coda.objectives.PassThrough`, which declare
 """
 
 import torch
-from tensordict import TensorDict
-from tensordict.nn import NormalParamExtractor, TensorDictModule
-from torch import nn
-from torchrl.modules import MultiAgentMLP, ProbabilisticActor, TanhNormal
+from helpers import mamujoco_batch, tanh_normal_actor
 from torchrl.objectives import IQLLoss, SoftUpdate, TD3BCLoss
 
-from torchrl_coda.modules import CentralisedCritic, CentralisedCriticConfig, CentralisedStateValue, GRUActor, GRUActorConfig
+from torchrl_coda.modules import (
+    CentralisedCritic,
+    CentralisedCriticConfig,
+    CentralisedStateValue,
+    GRUActor,
+    GRUActorConfig,
+)
 from torchrl_coda.objectives import PassThrough
 
 B, T, S, N, O, A = 8, 20, 17, 2, 12, 3
-
-
-def mamujoco_batch(seed=0):
-    g = torch.Generator().manual_seed(seed)
-    f = torch.zeros(B, T, N, 1, dtype=torch.bool)
-    return TensorDict(
-        {
-            "state": torch.randn(B, T, S, generator=g),
-            ("agent", "observation"): torch.randn(B, T, N, O, generator=g),
-            ("agent", "action"): torch.rand(B, T, N, A, generator=g) * 2 - 1,
-            ("next", "state"): torch.randn(B, T, S, generator=g),
-            ("next", "agent", "observation"): torch.randn(B, T, N, O, generator=g),
-            ("next", "agent", "reward"): torch.randn(B, T, 1, 1, generator=g).expand(B, T, N, 1).clone(),
-            ("next", "agent", "done"): f,
-            ("next", "agent", "terminated"): f.clone(),
-            ("next", "agent", "truncated"): f.clone(),
-            ("next", "done"): f[..., 0, :].clone(),
-            ("next", "terminated"): f[..., 0, :].clone(),
-            ("next", "truncated"): f[..., 0, :].clone(),
-        },
-        [B, T],
-    )
 
 
 KEYS = dict(
@@ -80,19 +61,7 @@ def test_td3bc_multi_agent():
 
 def test_iql_multi_agent_tanh_normal():
     torch.manual_seed(0)
-    net = nn.Sequential(
-        MultiAgentMLP(O, 2 * A, n_agents=N, centralised=False, share_params=True, depth=2, num_cells=64),
-        NormalParamExtractor(),
-    )
-    policy = TensorDictModule(net, in_keys=[("agent", "observation")], out_keys=[("agent", "loc"), ("agent", "scale")])
-    actor = ProbabilisticActor(
-        policy,
-        in_keys=[("agent", "loc"), ("agent", "scale")],
-        out_keys=[("agent", "action")],
-        distribution_class=TanhNormal,
-        distribution_kwargs={"low": -1.0, "high": 1.0},
-        return_log_prob=False,
-    )
+    actor = tanh_normal_actor(N, O, A)
     critic = CentralisedCritic(CentralisedCriticConfig(S, N, A))
     value = CentralisedStateValue(S, N)
     loss = IQLLoss(PassThrough(actor, ["state"]), critic, value, loss_function="l2")
