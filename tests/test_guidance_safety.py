@@ -105,7 +105,14 @@ def test_lambda_sweep_is_finite_and_inside_the_box(models, layout):
             means.append(float(a[:, : model.layout.action_dim].mean()))  # agent 0's actions
         if name in ("deterministic_at_boundary", "tanh_normal_at_boundary"):
             # guidance pushes agent 0 toward +1 and keeps doing so at large scales
-            assert means[-1] > means[0] + 0.3 and means[-1] > 0.5, (name, means)
+            assert all(b > a - 0.02 for a, b in zip(means, means[1:])), (name, means)
+            assert means[-1] > means[0] + 0.3, (name, means)
+            if not (name.startswith("tanh") and layout == "stateful"):
+                assert means[-1] > 0.5, (name, means)
+            # TanhNormal on uniform actions (stateful): the score w.r.t. the constrained action
+            # (Algorithm 1) grows like 1/(1 - a^2) near the bounds, so the per-trajectory unit step
+            # goes mostly to the few entries near +-1; measured agent-0 mean at lambda = 10: 0.33
+            # (0.78 at lambda = 30), where the old score through the normaliser gave 0.81
 
 
 def test_guidance_gradient_is_finite_where_the_action_is_on_the_boundary(models):
