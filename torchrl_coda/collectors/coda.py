@@ -45,7 +45,14 @@ from torchrl.collectors import BaseCollector
 
 from torchrl_coda.diffusion.guidance import PolicyGuidance
 from torchrl_coda.diffusion.model import TrajectoryDiffusion
-from torchrl_coda.replay.synthetic import SyntheticConfig, SyntheticSource, conform_to, valid_transitions
+from torchrl_coda.replay.synthetic import (
+    AdaptiveScale,
+    SyntheticConfig,
+    SyntheticSource,
+    conform_to,
+    resolve_guidance_scale,
+    valid_transitions,
+)
 
 TRAJ_IDS = ("collector", "traj_ids")
 
@@ -58,14 +65,16 @@ class CODACollectorConfig:
         frames_per_batch: requested transitions per batch; a batch has
             ``ceil(frames_per_batch / H)`` windows of ``H`` steps.
         total_frames: stop after this many frames (``-1``: never stop).
-        guidance_scale: lambda of :class:`PolicyGuidance` (paper: 0.6 to 1.0 on MaMuJoCo).
+        guidance_scale: lambda of :class:`PolicyGuidance` (paper: 0.6 to 1.0 on MaMuJoCo), or
+            ``"auto"`` / an :class:`~torchrl_coda.replay.synthetic.AdaptiveScale`: lambda chosen
+            per batch (one generation round) from a probe of a log grid.
         schedule: guidance schedule name (default ``"cosine"``, see ``guidance_schedule``).
         cfg_scale: CFG weight ``w`` when a ``condition`` is used (paper: 1.0).
     """
 
     frames_per_batch: int
     total_frames: int = -1
-    guidance_scale: float = 1.0
+    guidance_scale: float | str | AdaptiveScale = 1.0
     schedule: str = "cosine"
     cfg_scale: float = 1.0
 
@@ -74,6 +83,7 @@ class CODACollectorConfig:
             raise ValueError(f"frames_per_batch must be >= 1, got {self.frames_per_batch}")
         if self.total_frames == 0 or self.total_frames < -1:
             raise ValueError(f"total_frames must be > 0 or -1 (endless), got {self.total_frames}")
+        resolve_guidance_scale(self.guidance_scale)  # a number, "auto" or an AdaptiveScale
 
 
 class CODACollector(BaseCollector):
@@ -89,7 +99,9 @@ class CODACollector(BaseCollector):
     Keyword Args:
         frames_per_batch: requested transitions per batch (see the module docstring).
         total_frames: total frames before the iterator stops (``-1``: endless).
-        guidance_scale: lambda of policy guidance.
+        guidance_scale: lambda of policy guidance, or ``"auto"`` (chosen per batch; the
+            choice, the probe's likelihoods/realism and its seconds are in
+            ``collector.source.last_round``).
         schedule: guidance schedule name.
         condition: ``() -> y`` returning the current CFG condition (conditional models).
         cfg_scale: CFG weight.
@@ -113,7 +125,7 @@ class CODACollector(BaseCollector):
         *,
         frames_per_batch: int,
         total_frames: int = -1,
-        guidance_scale: float = 1.0,
+        guidance_scale: float | str | AdaptiveScale = 1.0,
         schedule: str = "cosine",
         condition: Callable[[], torch.Tensor] | None = None,
         cfg_scale: float = 1.0,
@@ -130,9 +142,12 @@ class CODACollector(BaseCollector):
         if source is None:
             if model is None:
                 raise ValueError("CODACollector needs a model (or a SyntheticSource via source=)")
-            guidance = PolicyGuidance(policy, guidance_scale, schedule=schedule) if policy is not None else None
+            scale, adaptive = resolve_guidance_scale(guidance_scale)
+            if adaptive is not None and policy is None:
+                raise ValueError("guidance_scale='auto' needs a policy to guide toward (policy=)")
+            guidance = PolicyGuidance(policy, scale, schedule=schedule) if policy is not None else None
             source = SyntheticSource(model, guidance=guidance, condition=condition,
-                                     config=SyntheticConfig(cfg_scale=cfg_scale))
+                                     config=SyntheticConfig(cfg_scale=cfg_scale), adaptive=adaptive)
         elif policy is not None and source.policy is not policy:
             raise ValueError("policy= differs from the policy of source=; give one of them")
         if generator is None:

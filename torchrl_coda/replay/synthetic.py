@@ -9,19 +9,46 @@
   condition ``y`` (CODA's policy descriptor, e.g. the polynomial-game actor's joint action, or a
   fixed high return for the return-conditioned baseline);
 * neither: unconditional diffusion (the SynthER-style baseline).
+
+Adaptive guidance scale (``adaptive=AdaptiveScale()``, or ``guidance_scale="auto"`` in
+:class:`CODATransform` / :class:`CODACollector`). The paper fixes lambda per environment and names
+choosing it adaptively as future work; its steering experiment shows the on-policy likelihood
+rising with lambda and collapsing past a peak whose place depends on the policy and the data.
+Each generation round therefore first samples a small *probe* batch for every lambda of a log
+grid (same noise for every lambda), scores it, and generates the round's trajectories with
+
+    lambda* = argmax_{lambda admissible} mean_probe sum_t sum_i log pi_i(a_t^i | o_t^i)
+
+(the log-density of the guidance itself). A lambda is admissible when the probe stays as realistic
+as the unguided one: its mean realism mismatch is at most ``(1 + realism_tolerance)`` times
+lambda = 0's. The default realism check, :class:`ObservationStateConsistency`, uses the fact that
+in MaMuJoCo each agent's observation is an exact slice of the global state: the map "observation
+channel -> equal state channel" is learned from the training data, and a sample's mismatch is the
+mean absolute difference over those pairs (in units of the channel's data std). Layouts without
+such a map (no global state, e.g. the polynomial games, or no observation channel equal to a
+state channel) fall back to likelihood only. Probing stops at the collapse: once a lambda's
+likelihood has fallen back by more than ``collapse_fraction`` of the best gain over lambda = 0,
+larger lambdas are not probed. The guidance object stays stateless (DESIGN §10): the choice is
+made here, per round, and recorded in :attr:`SyntheticSource.last_round` (chosen lambda, the grid's
+likelihoods and realism, the probe's seconds) for a logger hook.
 """
 
 from __future__ import annotations
 
+import math
+import time
 from dataclasses import dataclass
 from typing import Callable
 
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_coda.data.trajectories import MASK
+from torchrl_coda.data.trajectories import MASK, TrajectoryLayout
 from torchrl_coda.diffusion.guidance import PolicyGuidance
 from torchrl_coda.diffusion.model import TrajectoryDiffusion
+from torchrl_coda.utils import randint
+
+Realism = Callable[[torch.Tensor], torch.Tensor]  # channels [B, C, H] (original units) -> [B]
 
 
 @dataclass
@@ -54,6 +81,170 @@ def valid_transitions(windows: TensorDictBase) -> TensorDictBase:
     return flat[keep].exclude(MASK)
 
 
+class ObservationStateConsistency:
+    """Realism score: mismatch between agents' observations and the global state they slice.
+
+    The channel map is learned from training data: observation channel ``j`` is paired with
+    the state channel ``k`` that equals it on every training row (up to ``atol`` relative to
+    the channel's magnitude), if there is one; constant channels are left out. A trajectory's
+    score is the mean over steps and pairs of ``|o_j - s_k| / std_j`` (``std_j`` of the data),
+    0 on the data themselves.
+
+    Args:
+        obs_index: ``[M]`` paired observation channels (indices into the full channel axis).
+        state_index: ``[M]`` their state channels.
+        scale: ``[M]`` data std of each paired observation channel.
+    """
+
+    def __init__(self, obs_index: torch.Tensor, state_index: torch.Tensor, scale: torch.Tensor):
+        if not (obs_index.shape == state_index.shape == scale.shape) or obs_index.ndim != 1:
+            raise ValueError("obs_index, state_index and scale must be 1-D tensors of one length")
+        self.obs_index, self.state_index, self.scale = obs_index, state_index, scale
+
+    def __len__(self) -> int:
+        return int(self.obs_index.numel())
+
+    @classmethod
+    def fit(cls, channels: torch.Tensor, layout: TrajectoryLayout, *, atol: float = 1e-6,
+            screen_rows: int = 4096, chunk: int = 16384) -> "ObservationStateConsistency | None":
+        """Learn the map from flat training channels.
+
+        Args:
+            channels: ``[T, C]`` training data in original units (``layout.to_channels``).
+            layout: their channel layout.
+            atol: equality tolerance, relative to ``1 + max |o_j|``.
+            screen_rows: candidate pairs are found on this many evenly spaced rows, then
+                checked on all ``T`` rows.
+            chunk: rows per verification chunk.
+
+        Returns:
+            The scorer, or ``None`` when the layout has no state or no observation channel
+            equals a state channel.
+        """
+        if not layout.state_dim or channels.ndim != 2 or channels.shape[0] == 0:
+            return None
+        obs_sl, st_sl = layout.slice("observation"), layout.slice("state")
+        obs, state = channels[:, obs_sl].double(), channels[:, st_sl].double()
+        t = obs.shape[0]
+        tol = atol * (1 + obs.abs().amax(0))  # [NO]
+        rows = torch.linspace(0, t - 1, min(t, screen_rows), device=obs.device).long()
+        diff = (obs[rows, :, None] - state[rows, None, :]).abs().amax(0)  # [NO, S]
+        std = obs.std(0) if t > 1 else torch.zeros(obs.shape[1], dtype=obs.dtype, device=obs.device)
+        pairs = []
+        for j in range(obs.shape[1]):
+            if not std[j] > 0 or not bool((diff[j] <= tol[j]).any()):
+                continue
+            k = int(diff[j].argmin())
+            worst = max(float((obs[lo:lo + chunk, j] - state[lo:lo + chunk, k]).abs().max())
+                        for lo in range(0, t, chunk))
+            if worst <= float(tol[j]):
+                pairs.append((obs_sl.start + j, st_sl.start + k, float(std[j])))
+        if not pairs:
+            return None
+        o, s_, sd = zip(*pairs)
+        dev = channels.device
+        return cls(torch.tensor(o, device=dev), torch.tensor(s_, device=dev),
+                   torch.tensor(sd, dtype=torch.float32, device=dev))
+
+    @classmethod
+    def from_model(cls, model: TrajectoryDiffusion) -> "ObservationStateConsistency | None":
+        """Learn the map from the data a model was fitted on (``None`` if it holds none, e.g.
+        right after ``TrajectoryDiffusion.load``: then pass ``fit(channels, layout)`` yourself)."""
+        data = getattr(model, "_data", None)  # the model's prepared training channels
+        if data is None:
+            return None
+        return cls.fit(data["raw"], model.layout)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        """``[B]`` mean ``|o_j - s_k| / std_j`` of trajectories ``[B, C, H]`` (original units)."""
+        idx_o, idx_s = self.obs_index.to(x.device), self.state_index.to(x.device)
+        gap = (x[:, idx_o] - x[:, idx_s]).abs() / self.scale.to(x.device, x.dtype)[:, None]
+        return gap.flatten(1).mean(1)
+
+
+@dataclass
+class AdaptiveScale:
+    """Per-round choice of the guidance scale lambda (see the module docstring).
+
+    Attributes:
+        grid: candidate lambdas, increasing, starting with 0 (unguided: the reference).
+        probe_trajectories: trajectories sampled per lambda (the same noise for every lambda).
+        realism_tolerance: admissible if the probe's mean realism mismatch is at most
+            ``(1 + realism_tolerance)`` times lambda = 0's (plus ``1e-3``, for a model whose
+            unguided samples match exactly).
+        collapse_fraction: stop probing once a lambda's likelihood is below
+            ``L_0 + (1 - collapse_fraction) (L_best - L_0)``, i.e. it gave back more than this
+            fraction of the best gain over lambda = 0 (``None``: probe the whole grid).
+        realism: ``"auto"`` (an :class:`ObservationStateConsistency` learned from the model's
+            training data, likelihood only when there is no such map), ``None`` (likelihood
+            only), or a callable ``channels [B, C, H] -> [B]`` mismatch (lower is more realistic).
+    """
+
+    grid: tuple[float, ...] = (0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)
+    probe_trajectories: int = 64
+    realism_tolerance: float = 0.25
+    collapse_fraction: float | None = 0.5
+    realism: str | Realism | None = "auto"
+
+    def __post_init__(self):
+        grid = tuple(float(v) for v in self.grid)
+        if len(grid) < 2 or grid[0] != 0.0 or any(b <= a for a, b in zip(grid, grid[1:])):
+            raise ValueError(f"AdaptiveScale.grid must be increasing, start at 0 and have >= 2 values, got {grid}")
+        if not all(math.isfinite(v) for v in grid):
+            raise ValueError(f"AdaptiveScale.grid must be finite, got {grid}")
+        self.grid = grid
+        if self.probe_trajectories < 1:
+            raise ValueError(f"AdaptiveScale.probe_trajectories must be >= 1, got {self.probe_trajectories}")
+        if not self.realism_tolerance >= 0:
+            raise ValueError(f"AdaptiveScale.realism_tolerance must be >= 0, got {self.realism_tolerance}")
+        if self.collapse_fraction is not None and not 0 < self.collapse_fraction <= 1:
+            raise ValueError(f"AdaptiveScale.collapse_fraction must be in (0, 1] or None, got {self.collapse_fraction}")
+        if isinstance(self.realism, str) and self.realism != "auto":
+            raise ValueError(f"AdaptiveScale.realism must be 'auto', None or a callable, got {self.realism!r}")
+
+
+def choose_scale(grid, log_likelihood, realism=None, tolerance: float = 0.25) -> tuple[int, list[bool]]:
+    """The grid index of the largest-likelihood admissible lambda.
+
+    Args:
+        grid: the probed lambdas, ``grid[0] == 0``.
+        log_likelihood: mean probe log-likelihood per lambda.
+        realism: mean probe realism mismatch per lambda (``None``: likelihood only).
+        tolerance: admissible iff ``realism[i] <= (1 + tolerance) realism[0] + 1e-3``.
+
+    Returns:
+        ``(index, admissible)``; ties go to the smaller lambda, non-finite likelihoods never win.
+    """
+    n = len(grid)
+    if realism is None:
+        admissible = [True] * n
+    else:
+        bound = (1 + tolerance) * realism[0] + 1e-3
+        admissible = [i == 0 or (math.isfinite(r) and r <= bound) for i, r in enumerate(realism)]
+    ll = [v if math.isfinite(v) else -math.inf for v in log_likelihood]
+    best = 0
+    for i in range(1, n):
+        if admissible[i] and ll[i] > ll[best]:
+            best = i
+    return best, admissible
+
+
+def resolve_guidance_scale(scale) -> tuple[float, AdaptiveScale | None]:
+    """``guidance_scale`` of the transform / collector: a number, ``"auto"`` or an :class:`AdaptiveScale`.
+
+    Returns:
+        ``(lambda, adaptive)``: the fixed lambda and ``None``, or ``(1.0, AdaptiveScale)`` (the
+        guidance's own scale is then unused: each round picks its lambda).
+    """
+    if isinstance(scale, AdaptiveScale):
+        return 1.0, scale
+    if isinstance(scale, str):
+        if scale != "auto":
+            raise ValueError(f"guidance_scale must be a number, 'auto' or an AdaptiveScale, got {scale!r}")
+        return 1.0, AdaptiveScale()
+    return float(scale), None
+
+
 class SyntheticSource:
     """Generates synthetic windows for the live policy from a trained diffusion model.
 
@@ -63,7 +254,19 @@ class SyntheticSource:
         condition: ``() -> y`` returning the current CFG condition ``[Y]`` or ``[n, Y]``, or
             ``None``. Exclusive with ``guidance``.
         config: sizes and CFG weight.
-        generator: source of randomness (the sampler's noise).
+        generator: source of randomness (the sampler's noise, and one probe seed per adaptive
+            round).
+        adaptive: choose lambda per round (needs ``guidance``; its own scale is then unused).
+
+    Attributes:
+        last_round: after each :meth:`generate_windows`, a dict for loggers: ``"round"``
+            (1-based), ``"num_trajectories"``, ``"guidance_scale"`` (lambda used, ``None``
+            without policy guidance), ``"adaptive"``, ``"seconds"`` (generation, without the
+            probe); for adaptive rounds also ``"grid"`` (the lambdas probed), ``"log_likelihood"``
+            (mean probe ``sum_t sum_i log pi``, the guidance's log-density), ``"realism"`` (mean
+            probe mismatch, or ``None``), ``"admissible"``, ``"realism_check"``
+            (``"observation_state"``, ``"custom"`` or ``"none"``), ``"stopped_at_collapse"``,
+            ``"probe_trajectories"`` and ``"probe_seconds"``. ``None`` before the first round.
     """
 
     def __init__(
@@ -74,7 +277,10 @@ class SyntheticSource:
         condition: Callable[[], torch.Tensor] | None = None,
         config: SyntheticConfig | None = None,
         generator: torch.Generator | None = None,
+        adaptive: AdaptiveScale | None = None,
     ):
+        if adaptive is not None and guidance is None:
+            raise ValueError("adaptive guidance scale needs policy guidance (guidance=PolicyGuidance(actor))")
         if guidance is not None and condition is not None:
             raise ValueError("give either guidance (policy guidance) or condition (CFG), not both")
         if condition is not None and model.config.cond_dim == 0:
@@ -86,7 +292,12 @@ class SyntheticSource:
         self.condition = condition
         self.config = config or SyntheticConfig()
         self.generator = generator
+        self.adaptive = adaptive
         self.num_generated = 0
+        self.num_rounds = 0
+        self.last_round: dict | None = None
+        self._realism: Realism | None = None
+        self._realism_kind: str | None = None  # resolved on the first adaptive round
 
     @property
     def policy(self):
@@ -95,21 +306,99 @@ class SyntheticSource:
 
     @torch.no_grad()
     def generate_windows(self, n: int | None = None) -> TensorDictBase:
-        """``[n, H]`` synthetic windows for the current policy (``"synthetic"`` True)."""
+        """``[n, H]`` synthetic windows for the current policy (``"synthetic"`` True).
+
+        With ``adaptive``, first probes the lambda grid and guides with the chosen lambda;
+        :attr:`last_round` records the round either way.
+        """
         n = n or self.config.num_trajectories
         cond = None
         if self.condition is not None:
             cond = torch.as_tensor(self.condition(), dtype=torch.float32).detach()
+        guidance, record = self.guidance, {}
+        if self.adaptive is not None:
+            record = self.probe_scales()
+            guidance = self.guidance.with_scale(record["guidance_scale"])
+        t0 = time.perf_counter()
         windows = self.model.sample(
             n,
-            guidance=self.guidance,
+            guidance=guidance,
             cond=cond,
             cfg_scale=self.config.cfg_scale,
             generator=self.generator,
             use_ema=self.config.use_ema,
         )
         self.num_generated += n
+        self.num_rounds += 1
+        self.last_round = {
+            "round": self.num_rounds,
+            "num_trajectories": n,
+            "guidance_scale": None if guidance is None else guidance.scale,
+            "adaptive": self.adaptive is not None,
+            "seconds": time.perf_counter() - t0,
+            **record,
+        }
         return windows
+
+    def _realism_check(self) -> tuple[Realism | None, str]:
+        if self._realism_kind is None:
+            spec = self.adaptive.realism
+            if spec == "auto":
+                self._realism = ObservationStateConsistency.from_model(self.model)
+                self._realism_kind = "none" if self._realism is None else "observation_state"
+            elif spec is None:
+                self._realism, self._realism_kind = None, "none"
+            else:
+                self._realism, self._realism_kind = spec, "custom"
+        return self._realism, self._realism_kind
+
+    @torch.no_grad()
+    def probe_scales(self) -> dict:
+        """Probe the adaptive grid for the current policy and choose lambda (no pool change).
+
+        Draws one seed from :attr:`generator`; every lambda's probe uses that seed (common
+        random numbers, so the grid's differences come from lambda, not from the noise).
+
+        Returns:
+            The adaptive entries of :attr:`last_round`, with ``"guidance_scale"`` the choice.
+        """
+        if self.adaptive is None or self.guidance is None:
+            raise RuntimeError("probe_scales needs adaptive= and policy guidance")
+        a, layout = self.adaptive, self.model.layout
+        realism, kind = self._realism_check()
+        t0 = time.perf_counter()
+        gen_device = self.generator.device if self.generator is not None else torch.device("cpu")
+        seed = int(randint(2**62, (1,), self.generator))
+        grid, lls, mismatch = [], [], []
+        stopped = False
+        for lam in a.grid:
+            probe_gen = torch.Generator(device=gen_device).manual_seed(seed)
+            guidance = self.guidance.with_scale(lam) if lam > 0 else None
+            x = self.model.sample_channels(a.probe_trajectories, guidance=guidance, generator=probe_gen,
+                                           use_ema=self.config.use_ema)
+            ll = self.guidance.trajectory_log_prob(self.guidance.policy_inputs(x, layout), layout)
+            grid.append(lam)
+            lls.append(float(ll.mean()))
+            if realism is not None:
+                mismatch.append(float(realism(x).mean()))
+            ll0, best = lls[0], max(v if math.isfinite(v) else -math.inf for v in lls)
+            if (a.collapse_fraction is not None and math.isfinite(ll0) and best > ll0
+                    and not lls[-1] >= ll0 + (1 - a.collapse_fraction) * (best - ll0)):
+                stopped = True
+                break
+        index, admissible = choose_scale(grid, lls, mismatch if realism is not None else None,
+                                         a.realism_tolerance)
+        return {
+            "guidance_scale": grid[index],
+            "grid": grid,
+            "log_likelihood": lls,
+            "realism": mismatch if realism is not None else None,
+            "admissible": admissible,
+            "realism_check": kind,
+            "stopped_at_collapse": stopped,
+            "probe_trajectories": a.probe_trajectories,
+            "probe_seconds": time.perf_counter() - t0,
+        }
 
     def generate(self, n: int | None = None) -> TensorDictBase:
         """Synthetic transitions ``[M]`` for the current policy (valid rows of ``n`` windows)."""

@@ -32,7 +32,14 @@ from torchrl.envs.transforms import Transform
 from torchrl_coda.data.keys import SYNTHETIC
 from torchrl_coda.diffusion.guidance import PolicyGuidance
 from torchrl_coda.diffusion.model import TrajectoryDiffusion
-from torchrl_coda.replay.synthetic import SyntheticConfig, SyntheticSource, conform_to, valid_transitions
+from torchrl_coda.replay.synthetic import (
+    AdaptiveScale,
+    SyntheticConfig,
+    SyntheticSource,
+    conform_to,
+    resolve_guidance_scale,
+    valid_transitions,
+)
 
 
 def _check_common_shapes(batch: TensorDictBase, rows: TensorDictBase) -> None:
@@ -68,7 +75,10 @@ class CODATransform(Transform):
         ratio: fraction alpha of each batch replaced by synthetic rows, in ``[0, 1]``.
         refresh_every: regenerate the pool every this many ``sample()`` calls (paper: every
             4 epochs; PGD: every 10k updates). The first sample always generates.
-        guidance_scale: lambda of :class:`PolicyGuidance`.
+        guidance_scale: lambda of :class:`PolicyGuidance`; ``"auto"`` (or an
+            :class:`~torchrl_coda.replay.synthetic.AdaptiveScale`) chooses lambda at every
+            refresh from a probe of a log grid (likelihood peak, realism kept); the choice is in
+            ``transform.source.last_round``.
         schedule: guidance schedule name (``"cosine"``).
         condition: ``() -> y`` for a CFG model instead of policy guidance.
         num_trajectories: trajectories generated per refresh.
@@ -84,7 +94,7 @@ class CODATransform(Transform):
         *,
         ratio: float = 0.5,
         refresh_every: int = 1000,
-        guidance_scale: float = 1.0,
+        guidance_scale: float | str | AdaptiveScale = 1.0,
         schedule: str = "cosine",
         condition: Callable[[], torch.Tensor] | None = None,
         num_trajectories: int = 1000,
@@ -100,13 +110,17 @@ class CODATransform(Transform):
         if source is None:
             if model is None:
                 raise ValueError("CODATransform needs a model (or a SyntheticSource via source=)")
-            guidance = PolicyGuidance(policy, guidance_scale, schedule=schedule) if policy is not None else None
+            scale, adaptive = resolve_guidance_scale(guidance_scale)
+            if adaptive is not None and policy is None:
+                raise ValueError("guidance_scale='auto' needs a policy to guide toward (policy=)")
+            guidance = PolicyGuidance(policy, scale, schedule=schedule) if policy is not None else None
             source = SyntheticSource(
                 model,
                 guidance=guidance,
                 condition=condition,
                 config=SyntheticConfig(num_trajectories=num_trajectories, cfg_scale=cfg_scale),
                 generator=generator,
+                adaptive=adaptive,
             )
         # plain attributes, not submodules: eval()/state_dict() of the buffer must not reach them
         self.__dict__["source"] = source
@@ -201,4 +215,5 @@ class CODATransform(Transform):
 
     def __repr__(self) -> str:
         return (f"{type(self).__name__}(ratio={self.ratio}, refresh_every={self.refresh_every}, "
-                f"guidance={self.source.guidance!r}, conditional={self.source.condition is not None})")
+                f"guidance={self.source.guidance!r}, adaptive={self.source.adaptive is not None}, "
+                f"conditional={self.source.condition is not None})")
