@@ -1,7 +1,7 @@
 """CODA as a drop-in for a plain TorchRL offline MARL loop (MaMuJoCo 2HalfCheetah, MADDPG+BC).
 
 The loop is ordinary TorchRL: an offline replay buffer of multi-agent windows, a loss module
-(``MADDPGBCLoss``, BRUD MADDPG+BC over TorchRL's ``TD3BCLoss``), Adam and ``SoftUpdate``.
+(``MADDPGBCLoss``, BRUD MADDPG+BC on recurrent windows, a TorchRL ``LossModule``), Adam and ``SoftUpdate``.
 Enabling CODA is the block marked ``# --- CODA ---``: fit a trajectory diffusion model on the
 same buffer and append a ``CODATransform`` that mixes policy-guided synthetic windows into every
 sampled batch. ``--no-coda`` runs the same loop without it.
@@ -38,12 +38,7 @@ from torchrl_coda.data import VaultDataset
 from torchrl_coda.diffusion.sampler import HeunSamplerConfig
 from torchrl_coda.diffusion.unet1d import UNet1DConfig
 from torchrl_coda.envs import make_mamujoco_env
-from torchrl_coda.modules import (
-    CentralisedCritic,
-    CentralisedCriticConfig,
-    GRUActor,
-    GRUActorConfig,
-)
+from torchrl_coda.modules import GRUActor, GRUActorConfig, TwinCritic, TwinCriticConfig
 from torchrl_coda.objectives import MADDPGBCLoss
 from torchrl_coda.utils import resolve_device
 
@@ -143,12 +138,12 @@ def main(cfg: Config, out: str | None) -> dict:
     t_data = time.perf_counter() - t0
 
     actor = GRUActor(GRUActorConfig(n_agents, obs_dim, act_dim))
-    critic = CentralisedCritic(CentralisedCriticConfig(state_dim, n_agents, act_dim))
+    critic = TwinCritic(TwinCriticConfig(state_dim, n_agents, act_dim))
     device = resolve_device(cfg.device)
     actor, critic = actor.to(device), critic.to(device)
     loss = MADDPGBCLoss(actor, critic)
     opt_critic = torch.optim.Adam(list(loss.qvalue_network_params.values(True, True)), lr=cfg.lr)
-    opt_actor = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
+    opt_actor = torch.optim.Adam(list(loss.actor_network_params.values(True, True)), lr=cfg.lr)
     updater = SoftUpdate(loss, tau=cfg.tau)
 
     t_fit = 0.0

@@ -22,6 +22,8 @@ from torchrl_coda.modules import (
     CentralisedStateValue,
     GRUActor,
     GRUActorConfig,
+    TwinCritic,
+    TwinCriticConfig,
 )
 from torchrl_coda.objectives import MADDPGBCLoss, PassThrough, make_target_updater
 
@@ -91,7 +93,7 @@ def train(loss, params_groups, rb, loss_keys, clamp=None, steps=25):
 def test_maddpg_bc_gru_on_augmented_windows():
     torch.manual_seed(0)
     actor = GRUActor(GRUActorConfig(N, O, A))
-    critic = CentralisedCritic(CentralisedCriticConfig(S, N, A))
+    critic = TwinCritic(TwinCriticConfig(S, N, A))
     loss = MADDPGBCLoss(actor, critic)
     rb = augmented_buffer(actor, windows=True)
     batch = rb.sample()

@@ -8,6 +8,7 @@ We wrap the actor in :class:`torchrl_coda.objectives.PassThrough`, which declare
 
 import torch
 from helpers import mamujoco_batch, tanh_normal_actor
+from torchrl.modules import set_recurrent_mode
 from torchrl.objectives import IQLLoss, SoftUpdate, TD3BCLoss
 
 from torchrl_coda.modules import (
@@ -36,7 +37,8 @@ def run(loss, data, loss_keys, steps=15):
     updater = SoftUpdate(loss, tau=0.005)
     first = last = None
     for _ in range(steps):
-        out = loss(data.clone())
+        with set_recurrent_mode(True):  # GRUActor unrolls [B, T] windows (TorchRL's recurrent contract)
+            out = loss(data.clone())
         total = sum(out[k] for k in loss_keys)
         opt.zero_grad()
         total.backward()

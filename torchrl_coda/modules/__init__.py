@@ -1,23 +1,17 @@
 """Actors and critics used by the learners."""
 
-from torchrl_coda.modules.actors import (  # noqa: E402
-    AgentGRUCell,
-    AgentLinear,
-    BiasActor,
-    BiasActorConfig,
-    GRUActor,
-    GRUActorConfig,
-)
+from torchrl_coda.modules.actors import BiasActor, BiasActorConfig  # noqa: E402
+from torchrl_coda.modules.gru_actor import GRUActor, GRUActorConfig, GRUPolicyNet  # noqa: E402
 from torchrl_coda.modules.critics import (  # noqa: E402
     CentralisedCritic,
     CentralisedCriticConfig,
     CentralisedStateValue,
     KnownRewardCritic,
+    TwinCritic,
+    TwinCriticConfig,
 )
 
 __all__ = [
-    "AgentGRUCell",
-    "AgentLinear",
     "BiasActor",
     "BiasActorConfig",
     "CentralisedCritic",
@@ -25,5 +19,8 @@ __all__ = [
     "CentralisedStateValue",
     "GRUActor",
     "GRUActorConfig",
+    "GRUPolicyNet",
     "KnownRewardCritic",
+    "TwinCritic",
+    "TwinCriticConfig",
 ]

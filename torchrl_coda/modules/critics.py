@@ -12,7 +12,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
-from tensordict.nn import TensorDictModule
+from tensordict.nn import TensorDictModule, TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.modules import MLP
@@ -141,3 +141,73 @@ class CentralisedStateValue(TensorDictModule):
         out_key: NestedKey = (GROUP, "state_value"),
     ):
         super().__init__(_StateValue(state_dim, n_agents, num_cells, activation), in_keys=[state_key], out_keys=[out_key])
+
+
+@dataclass(frozen=True)
+class TwinCriticConfig:
+    """Twin centralised critics of MADDPG+BC (OG-MARL ``StateAndJointActionCritic``, two copies).
+
+    Args:
+        state_dim: global state size S.
+        n_agents: number of agents N.
+        action_dim: per-agent action size A.
+        num_cells: hidden widths (OG-MARL: 128, 128).
+        num_critics: K independently initialised critics (2: clipped double-Q).
+    """
+
+    state_dim: int
+    n_agents: int
+    action_dim: int
+    num_cells: Sequence[int] = (128, 128)
+    num_critics: int = 2
+
+
+class _EnsembleLinear(nn.Module):
+    """K independent affine maps evaluated in one batched matmul: ``[K, M, I] -> [K, M, O]``."""
+
+    def __init__(self, k: int, in_features: int, out_features: int):
+        super().__init__()
+        bound = 1.0 / in_features**0.5  # torch.nn.Linear's default init, per critic
+        self.weight = nn.Parameter(torch.empty(k, in_features, out_features).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(k, 1, out_features).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() == 2:  # [M, I] shared by all critics: one [M, I] @ [I, K*O] matmul
+            k, i, o = self.weight.shape
+            w = self.weight.permute(1, 0, 2).reshape(i, k * o)
+            return (x @ w).reshape(-1, k, o).transpose(0, 1) + self.bias
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class TwinCritic(TensorDictModuleBase):
+    """``Q_k(s, a_1..a_N)`` for ``k = 1..K``: K MLPs over ``state ⊕ flatten(joint action)``, batched.
+
+    The tensor method :meth:`q` is what :class:`~torchrl_coda.objectives.MADDPGBCLoss` calls; as a
+    TensorDict module (``forward``) it reads ``"state"`` and ``("agent", "action")`` and writes
+    ``("agent", "state_action_value")`` ``[*B, N, K]`` (the team value of each critic, copied per agent).
+
+    Args:
+        config: :class:`TwinCriticConfig`.
+    """
+
+    def __init__(self, config: TwinCriticConfig):
+        super().__init__()
+        self.config = c = config
+        widths = [c.state_dim + c.n_agents * c.action_dim, *c.num_cells, 1]
+        self.layers = nn.ModuleList(_EnsembleLinear(c.num_critics, i, o) for i, o in zip(widths[:-1], widths[1:]))
+        self.in_keys = [STATE, ACTION_KEY]
+        self.out_keys = [VALUE_KEY]
+
+    def q(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """``[K, *B]`` values of ``state [*B, S]`` and joint ``action [*B, N, A]``."""
+        lead = state.shape[:-1]
+        x = torch.cat([state, action.flatten(-2)], -1).reshape(-1, self.layers[0].weight.shape[1])
+        for layer in self.layers[:-1]:
+            x = torch.relu(layer(x))
+        return self.layers[-1](x).reshape(self.config.num_critics, *lead)
+
+    def forward(self, tensordict):
+        q = self.q(tensordict.get(STATE), tensordict.get(ACTION_KEY))  # [K, *B]
+        q = q.movedim(0, -1).unsqueeze(-2).expand(*q.shape[1:], self.config.n_agents, q.shape[0])
+        tensordict.set(VALUE_KEY, q)
+        return tensordict

@@ -1,9 +1,11 @@
-"""Offline multi-agent losses (BRUD MADDPG over TorchRL DDPGLoss)."""
+"""Offline multi-agent losses: BRUD MADDPG over TorchRL's DDPGLoss, MADDPG+BC on recurrent windows, BC."""
 
 from torchrl_coda.objectives.maddpg import MADDPGLoss, brud_splice  # noqa: E402
-from torchrl_coda.objectives.maddpg_bc import MADDPGBCConfig, MADDPGBCLoss, PassThrough, make_target_updater  # noqa: E402
+from torchrl_coda.objectives.maddpg_bc import BCLoss, MADDPGBCConfig, MADDPGBCLoss, make_target_updater  # noqa: E402
+from torchrl_coda.objectives.passthrough import PassThrough  # noqa: E402
 
 __all__ = [
+    "BCLoss",
     "MADDPGBCConfig",
     "MADDPGBCLoss",
     "MADDPGLoss",
