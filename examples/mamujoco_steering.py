@@ -9,10 +9,18 @@ the mean action log-likelihood of the samples under each policy: the Gaussian su
 * ``behaviour``: the dataset's own Good behaviour actors (``policies/Good_actor_<i>.pt`` beside the
   shared vaults; the paper's "Expert" is a trained learner), when those files exist.
 
+Beside the sweep, for each policy and seed, the adaptive scale (``AdaptiveScale``: a probe of
+``--probe-trajectories`` per lambda of ``--adaptive-grid``, realism by the observation/state
+consistency learned from the vault) picks lambda and generates the same number of trajectories;
+the JSON records each choice, the probe's likelihoods and realism, and its seconds. ``--before``
+also sweeps the score as it was taken before issue 11 (through the CDF normaliser), for the
+before/after figure.
+
 Data: the shared vault ``../shared/datasets/mamujoco/2halfcheetah.vlt`` (``--uid``, default
 Replay) when it exists, otherwise random-action rollouts of ``make_mamujoco_env``.
 
     python examples/mamujoco_steering.py --out outputs/steering
+    python examples/mamujoco_steering.py --before --out outputs/steering   # + the old score
     python examples/mamujoco_steering.py --quick --out /tmp/steering       # smoke run
 """
 
@@ -38,6 +46,7 @@ from torchrl_coda.diffusion.guidance import policy_log_prob
 from torchrl_coda.diffusion.sampler import HeunSamplerConfig
 from torchrl_coda.envs import make_mamujoco_env
 from torchrl_coda.modules import GRUActor, GRUActorConfig
+from torchrl_coda.replay.synthetic import AdaptiveScale, SyntheticConfig, SyntheticSource
 from torchrl_coda.utils import resolve_device
 
 REPO = Path(__file__).resolve().parents[1]
@@ -59,6 +68,10 @@ class Config:
     seeds: int = 3
     sampler_steps: int = 40
     random_episodes: int = 10  # fallback dataset when the vault is absent
+    adaptive_grid: tuple[float, ...] = AdaptiveScale.grid
+    probe_trajectories: int = AdaptiveScale.probe_trajectories
+    realism_tolerance: float = AdaptiveScale.realism_tolerance
+    before: bool = False  # also sweep the score through the CDF normaliser (before issue 11)
     seed: int = 0
     device: str = "cpu"  # where the model samples and the policies run ("cuda", "auto")
     out: str = "outputs/steering"
@@ -68,6 +81,24 @@ class Config:
         if self.quick:
             self.diffusion_steps, self.trajectories, self.seeds = 30, 16, 1
             self.scales, self.sampler_steps, self.random_episodes = (0.0, 1.0), 6, 2
+            self.adaptive_grid, self.probe_trajectories = (0.0, 1.0), 8
+
+
+class ThroughNormaliser(PolicyGuidance):
+    """The score before issue 11, for the before/after comparison: differentiated w.r.t. the
+    normalised actions through the inverse CDF (zero on the flat segments at +-1), NaN/inf
+    set to zero."""
+
+    def gradient(self, denoised, layout, normalizer):
+        acts, obs_sl = layout.action_channels, layout.slice("observation")
+        z = denoised.detach()
+        obs = normalizer.inverse(z[:, obs_sl], obs_sl)
+        with torch.enable_grad():
+            z_act = z[:, acts].clone().requires_grad_(True)
+            act = normalizer.inverse(z_act, acts)
+            logp = self.trajectory_log_prob(self._inputs(obs, act, None, layout), layout)
+            (g,) = torch.autograd.grad(logp.sum(), z_act)
+        return torch.nan_to_num(g, nan=0.0, posinf=0.0, neginf=0.0)
 
 
 def behaviour_policy(folder: Path, uid: str = "Good") -> TensorDictModule | None:
@@ -115,7 +146,7 @@ def surrogate_log_likelihood(windows, policy) -> torch.Tensor:
 def main(cfg: Config) -> dict:
     os.makedirs(cfg.out, exist_ok=True)
     torch.manual_seed(cfg.seed)
-    data, source = offline_data(cfg)
+    data, source_name = offline_data(cfg)
     t0 = time.perf_counter()
     model = TrajectoryDiffusion.from_data(data, DiffusionConfig(
         horizon=cfg.horizon, lr=cfg.lr, batch_size=cfg.batch_size,
@@ -129,30 +160,69 @@ def main(cfg: Config) -> dict:
     if behaviour is not None:
         policies["behaviour"] = behaviour
     policies = {name: p.to(model.device) for name, p in policies.items()}
-    results = {name: {"mean": [], "stderr": [], "per_seed": []} for name in policies}
-    runs = [(name, lam) for name in policies for lam in cfg.scales]
-    for name, lam in tqdm(runs, desc="lambda sweep"):
-        policy = policies[name]
-        per_seed = []
-        for s in range(cfg.seeds):
-            g = torch.Generator().manual_seed(cfg.seed + 100 + s)
-            guidance = PolicyGuidance(policy, lam) if lam > 0 else None
-            windows = model.sample(cfg.trajectories, guidance=guidance, generator=g)
-            per_seed.append(float(surrogate_log_likelihood(windows, policy).mean()))
-        t = torch.tensor(per_seed)
-        results[name]["per_seed"].append(per_seed)
-        results[name]["mean"].append(float(t.mean()))
-        results[name]["stderr"].append(float(t.std() / math.sqrt(len(per_seed))) if len(per_seed) > 1 else 0.0)
 
-    report = {"config": dataclasses.asdict(cfg), "data": source, "fit_seconds": fit_seconds,
+    def sweep(guidance_cls) -> dict:
+        results = {name: {"mean": [], "stderr": [], "per_seed": []} for name in policies}
+        runs = [(name, lam) for name in policies for lam in cfg.scales]
+        for name, lam in tqdm(runs, desc=f"lambda sweep ({guidance_cls.__name__})"):
+            policy = policies[name]
+            per_seed = []
+            for s in range(cfg.seeds):
+                g = torch.Generator().manual_seed(cfg.seed + 100 + s)
+                guidance = guidance_cls(policy, lam) if lam > 0 else None
+                windows = model.sample(cfg.trajectories, guidance=guidance, generator=g)
+                per_seed.append(float(surrogate_log_likelihood(windows, policy).mean()))
+            results[name]["per_seed"].append(per_seed)
+            results[name]["mean"].append(sum(per_seed) / len(per_seed))
+            results[name]["stderr"].append(_stderr(per_seed))
+        return results
+
+    results = sweep(PolicyGuidance)
+    before = sweep(ThroughNormaliser) if cfg.before else None
+
+    adaptive = {}
+    for name, policy in tqdm(policies.items(), desc="adaptive lambda"):
+        rounds, lls = [], []
+        for s in range(cfg.seeds):
+            source = SyntheticSource(
+                model, guidance=PolicyGuidance(policy),
+                adaptive=AdaptiveScale(grid=cfg.adaptive_grid, probe_trajectories=cfg.probe_trajectories,
+                                       realism_tolerance=cfg.realism_tolerance),
+                config=SyntheticConfig(num_trajectories=cfg.trajectories),
+                generator=torch.Generator().manual_seed(cfg.seed + 100 + s))
+            windows = source.generate_windows()
+            lls.append(float(surrogate_log_likelihood(windows, policy).mean()))
+            rounds.append(source.last_round)
+        adaptive[name] = {
+            "chosen": [r["guidance_scale"] for r in rounds], "log_likelihood": lls,
+            "mean": sum(lls) / len(lls), "stderr": _stderr(lls), "rounds": rounds,
+            "probe_seconds": [r["probe_seconds"] for r in rounds],
+            "generate_seconds": [r["seconds"] for r in rounds],
+        }
+
+    report = {"config": dataclasses.asdict(cfg), "data": source_name, "fit_seconds": fit_seconds,
               "final_fit_loss": sum(losses[-50:]) / max(len(losses[-50:]), 1),
-              "scales": list(cfg.scales), "log_likelihood": results}
+              "scales": list(cfg.scales), "log_likelihood": results, "adaptive": adaptive}
+    if before is not None:
+        report["log_likelihood_through_normaliser"] = before
     with open(os.path.join(cfg.out, "steering.json"), "w") as f:
         json.dump(report, f, indent=1)
     report["plot"] = plot(report, cfg.out)
     for name, r in results.items():
         print(name, " ".join(f"lambda={lam:g}: {m:.1f}" for lam, m in zip(cfg.scales, r["mean"])))
+        if before is not None:
+            print("  before (through the normaliser): " + " ".join(f"{m:.1f}" for m in before[name]["mean"]))
+        a = adaptive[name]
+        print(f"  adaptive: lambda = {a['chosen']}, log-likelihood {a['mean']:.1f} +- {a['stderr']:.1f}, "
+              f"probe {sum(a['probe_seconds']) / len(a['probe_seconds']):.1f} s vs generation "
+              f"{sum(a['generate_seconds']) / len(a['generate_seconds']):.1f} s per round")
     return report
+
+
+def _stderr(values) -> float:
+    """Standard error of the mean over seeds (0 for one seed)."""
+    t = torch.tensor(values)
+    return float(t.std() / math.sqrt(len(values))) if len(values) > 1 else 0.0
 
 
 def plot(report: dict, out: str) -> str:
@@ -162,18 +232,32 @@ def plot(report: dict, out: str) -> str:
     import matplotlib.pyplot as plt
 
     scales = report["scales"]
-    x = [s if s > 0 else min(v for v in scales if v > 0) / 3 for s in scales] if len(scales) > 1 else scales
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for name, r in report["log_likelihood"].items():
+    positive = [v for v in scales if v > 0]
+    zero_at = min(positive) / 3 if positive else 1.0
+
+    def xs(values):
+        return [v if v > 0 else zero_at for v in values]
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    before = report.get("log_likelihood_through_normaliser")
+    for k, (name, r) in enumerate(report["log_likelihood"].items()):
+        color = f"C{k}"
         m, e = torch.tensor(r["mean"]), torch.tensor(r["stderr"])
-        ax.plot(x, m, "o-", label=name)
-        ax.fill_between(x, m - e, m + e, alpha=0.2)
+        ax.plot(xs(scales), m, "o-", color=color, label=name)
+        ax.fill_between(xs(scales), m - e, m + e, color=color, alpha=0.2)
+        if before is not None:
+            ax.plot(xs(scales), before[name]["mean"], "s--", color=color, alpha=0.6, ms=3,
+                    label=f"{name}, before (score through the normaliser)")
+        a = report["adaptive"].get(name)
+        if a is not None:
+            ax.plot(xs(a["chosen"]), a["log_likelihood"], "*", color=color, ms=13, mec="k",
+                    label=f"{name}, adaptive lambda")
     if len(scales) > 1:
         ax.set_xscale("log")
     ax.set_xlabel("guidance scale lambda (leftmost point: lambda = 0, unguided)")
     ax.set_ylabel("mean log-likelihood under the policy")
     ax.set_title(f"On-policy steering ({report['data']})", fontsize=9)
-    ax.legend()
+    ax.legend(fontsize=7)
     fig.tight_layout()
     path = os.path.join(out, "steering.png")
     fig.savefig(path, dpi=110)

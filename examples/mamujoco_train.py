@@ -1,0 +1,39 @@
+"""One MaMuJoCo offline run: MADDPG+BC (or BC alone) on an OG-MARL vault, optionally with CODA.
+
+    python examples/mamujoco_train.py --dataset Replay --method none            # MADDPG+BC
+    python examples/mamujoco_train.py --dataset Replay --method diffusion       # + unguided synthetic data
+    python examples/mamujoco_train.py --dataset Replay --method coda            # + policy-guided data (CODA)
+    python examples/mamujoco_train.py --dataset Good --learner bc               # the BC-only arm
+    python examples/mamujoco_train.py --updates 200 --eval-every 100 --eval-episodes 1   # smoke run
+
+Every flag is a field of ``MaMuJoCoTrainConfig`` (``torchrl_coda.train.mamujoco``). The run folder
+``<out-dir>/<dataset>/<learner>-<method>/seed<k>`` gets ``summary.json`` (config, logged scalars,
+evaluations, generation rounds, timings), ``curve.png``, TorchRL CSV logs and ``checkpoint.pt``;
+re-running the same command resumes an interrupted run and returns at once for a finished one.
+``diffusion`` and ``coda`` read the diffusion model from ``--diffusion-path`` (default
+``<out-dir>/diffusion/<dataset>.pt``) and fit it there first when it is absent.
+"""
+
+from __future__ import annotations
+
+import json
+
+from torchrl_coda.cli import config_from_args
+from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig, run_dir, train_mamujoco
+from torchrl_coda.utils import resolve_device
+
+
+def _check(kw: dict) -> None:
+    resolve_device(kw["device"])  # fail before any work if e.g. CUDA is absent
+
+
+def main(argv=None) -> dict:
+    cfg = config_from_args(MaMuJoCoTrainConfig, argv, description=__doc__, check=_check)
+    summary = train_mamujoco(cfg)
+    print(json.dumps({"run": str(run_dir(cfg)), "final_return": summary["final_return"],
+                      "updates_per_s": summary["seconds"]["updates_per_s"]}))
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,150 @@
+"""The MaMuJoCo experiment: one run per method, resume, the sweep and the summary, on a tiny vault.
+
+The vault is written in the test from random-action rollouts of the real 2HalfCheetah env
+(3 episodes of 30 steps), so nothing here needs ``../shared``.
+"""
+
+import json
+import math
+
+import pytest
+import torch
+
+pytest.importorskip("gymnasium_robotics")
+pytest.importorskip("tensorstore")
+
+from torchrl_coda.data.vault import transitions_to_leaves, write_vault  # noqa: E402
+from torchrl_coda.envs import make_mamujoco_env  # noqa: E402
+from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig, run_dir, train_mamujoco  # noqa: E402
+from torchrl_coda.train.summary import collect_runs, markdown_table, mean_se, summarise  # noqa: E402
+from torchrl_coda.train.sweep import grid_commands, grid_configs, run_status  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def tiny_vault(tmp_path_factory):
+    root = tmp_path_factory.mktemp("vault") / "2halfcheetah.vlt"
+    env = make_mamujoco_env(seed=0, max_steps=30)
+    torch.manual_seed(0)
+    roll = env.rollout(90, break_when_any_done=False)
+    write_vault(root, "Tiny", transitions_to_leaves(roll))
+    return str(root)
+
+
+def tiny(tiny_vault, tmp_path, **kw):
+    base = dict(vault=tiny_vault, dataset="Tiny", updates=6, batch_size=4, seq_len=5, eval_every=6,
+                eval_episodes=1, env_max_steps=20, log_every=2, checkpoint_every=3, out_dir=str(tmp_path / "runs"),
+                diffusion_fit_steps=5, sampler_steps=3, pool_size=8, refresh_every=3)
+    base.update(kw)
+    return MaMuJoCoTrainConfig(**base)
+
+
+@pytest.mark.parametrize("method,learner", [("none", "maddpg_bc"), ("diffusion", "maddpg_bc"),
+                                            ("coda", "maddpg_bc"), ("none", "bc")])
+def test_each_method_smoke_run(tiny_vault, tmp_path, method, learner):
+    cfg = tiny(tiny_vault, tmp_path, method=method, learner=learner)
+    s = train_mamujoco(cfg, progress=False)
+    folder = run_dir(cfg)
+    assert s["finished"] and (folder / "curve.png").exists() and (folder / "csv").exists()
+    assert json.loads((folder / "summary.json").read_text())["final_return"] == s["final_return"]
+    assert len(s["final_returns"]) == 1 and math.isfinite(s["final_return"])
+    assert [h["step"] for h in s["history"]] == [2, 4, 6]
+    if learner == "maddpg_bc":
+        assert all(math.isfinite(h["loss_qvalue"]) for h in s["history"])
+    if method == "none":
+        assert s["refreshes"] == [] and s["diffusion"] is None
+    else:
+        # a pool at step 0 and one regenerated at step 3; mixed batches give Q on real and synthetic rows
+        assert [r["step"] for r in s["refreshes"]] == [0, 3]
+        assert all(math.isfinite(r["pool_logp"]) for r in s["refreshes"])
+        assert "q_data_synthetic" in s["history"][-1] and "q_data_real" in s["history"][-1]
+        assert s["diffusion"]["fit_steps"] == 5
+    # finished: running it again returns the same summary without training
+    assert train_mamujoco(cfg, progress=False)["seconds"] == s["seconds"]
+
+
+@pytest.mark.parametrize("method", ["none", "coda"])
+def test_resumed_run_equals_uninterrupted(tiny_vault, tmp_path, method):
+    full = tiny(tiny_vault, tmp_path / "a", method=method, updates=8, eval_episodes=0)
+    train_mamujoco(full, progress=False)
+    part = tiny(tiny_vault, tmp_path / "b", method=method, updates=4, eval_episodes=0)
+    part = MaMuJoCoTrainConfig(**{**part.__dict__, "diffusion_path": str(full.model_path())})
+    full = MaMuJoCoTrainConfig(**{**full.__dict__, "diffusion_path": str(full.model_path())})
+    train_mamujoco(part, progress=False)
+    resumed = MaMuJoCoTrainConfig(**{**part.__dict__, "updates": 8})
+    s = train_mamujoco(resumed, progress=False)
+    assert s["resumed_from"] == 4
+    a = torch.load(run_dir(full) / "checkpoint.pt", weights_only=False)
+    b = torch.load(run_dir(resumed) / "checkpoint.pt", weights_only=False)
+    assert a["step"] == b["step"] == 8
+    for key, value in a["loss"].items():
+        torch.testing.assert_close(b["loss"][key], value, rtol=0, atol=0, msg=key)
+    assert [h["loss_actor"] for h in a["history"]] == [h["loss_actor"] for h in b["history"]]
+
+
+def test_bad_inputs_name_the_field(tiny_vault, tmp_path):
+    with pytest.raises(ValueError, match="method"):
+        tiny(tiny_vault, tmp_path, method="synther")
+    with pytest.raises(ValueError, match="guidance_scale"):
+        tiny(tiny_vault, tmp_path, guidance_scale="lots")
+    with pytest.raises(FileNotFoundError, match="vault"):
+        train_mamujoco(tiny(tiny_vault, tmp_path, vault=str(tmp_path / "none.vlt")), progress=False)
+    # a 2HalfCheetah vault against the 4Ant env: the error names the observation field
+    with pytest.raises(ValueError, match="observation"):
+        train_mamujoco(tiny(tiny_vault, tmp_path, scenario="4ant"), progress=False)
+    # a vault without the global state
+    env = make_mamujoco_env(seed=0, max_steps=10)
+    leaves = transitions_to_leaves(env.rollout(20, break_when_any_done=False))
+    leaves.pop("infos.state")
+    from torchrl_coda.data.vault import VaultFields
+
+    write_vault(tmp_path / "nostate.vlt", "X", leaves, fields=VaultFields(state=None))
+    with pytest.raises(ValueError, match="state"):
+        train_mamujoco(tiny(tiny_vault, tmp_path, vault=str(tmp_path / "nostate.vlt"), dataset="X"), progress=False)
+
+
+def test_sweep_skips_finished_and_resumes_interrupted(tiny_vault, tmp_path):
+    from torchrl_coda.train.sweep import run_grid
+
+    configs = grid_configs(["Tiny"], ["none"], [0, 1], ["maddpg_bc", "bc"], **{
+        k: v for k, v in tiny(tiny_vault, tmp_path).__dict__.items() if k not in ("dataset", "method", "seed", "learner")})
+    assert len(configs) == 4
+    lines = grid_commands(configs)
+    assert len(lines) == 4 and all(line.startswith("OMP_NUM_THREADS=1 ") and "mamujoco_train.py" in line for line in lines)
+    # seed 0 of maddpg_bc finished, seed 1 interrupted after 3 updates (a checkpoint, no summary)
+    train_mamujoco(configs[0], progress=False)
+    interrupted = MaMuJoCoTrainConfig(**{**configs[1].__dict__, "updates": 3})
+    train_mamujoco(interrupted, progress=False)
+    (run_dir(interrupted) / "summary.json").unlink()
+    assert [run_status(c) for c in configs] == ["finished", "interrupted", "new", "new"]
+    result = run_grid(configs, jobs=2, echo=lambda *_: None)
+    assert result == {"skipped": 1, "ran": 3, "failed": []}
+    assert all(run_status(c) == "finished" for c in configs)
+    resumed = json.loads((run_dir(configs[1]) / "summary.json").read_text())
+    assert resumed["resumed_from"] == 3
+    assert run_grid(configs, jobs=2, echo=lambda *_: None) == {"skipped": 4, "ran": 0, "failed": []}
+
+
+def _fake_run(root, ds, learner, method, seed, final, evals):
+    folder = root / ds / f"{learner}-{method}" / f"seed{seed}"
+    folder.mkdir(parents=True)
+    s = {"finished": True, "dataset": ds, "learner": learner, "method": method, "seed": seed,
+         "final_return": final, "final_returns": [final], "history": [{"step": 10, "q_data": 1.0}],
+         "evals": [{"step": st, "mean": v} for st, v in evals], "refreshes": [],
+         "config": {"vault": str(root / "no.vlt"), "updates": 10, "guidance_scale": "0.6"},
+         "seconds": {"train": 1.0, "eval": 0.5, "generation": 0.0, "updates_per_s": 10.0}}
+    (folder / "summary.json").write_text(json.dumps(s))
+
+
+def test_summary_mean_and_standard_error_on_hand_made_logs(tmp_path):
+    for seed, final in enumerate([100.0, 200.0, 600.0]):
+        _fake_run(tmp_path, "Replay", "maddpg_bc", "none", seed, final, [(5, final / 2), (10, final)])
+    _fake_run(tmp_path, "Replay", "maddpg_bc", "coda", 0, 50.0, [(10, 50.0)])
+    m, se = mean_se([100.0, 200.0, 600.0])
+    assert m == pytest.approx(300.0) and se == pytest.approx(math.sqrt(70000.0 / 3))  # std 264.58 / sqrt(3)
+    summary = summarise(collect_runs(tmp_path))
+    g = summary["Replay"]["methods"]["maddpg_bc-none"]
+    assert g["mean"] == pytest.approx(300.0) and g["se"] == pytest.approx(152.7525, rel=1e-5)
+    assert [c["step"] for c in g["curve"]] == [5, 10] and g["curve"][0]["mean"] == pytest.approx(150.0)
+    assert math.isnan(summary["Replay"]["methods"]["maddpg_bc-coda"]["se"])
+    table = markdown_table(summary)
+    assert "300.0 ± 152.8 (n=3)" in table and "50.0 (n=1)" in table

@@ -1,0 +1,161 @@
+"""The MaMuJoCo comparison grid (datasets x methods x learners x seeds) as independent runs.
+
+Each run is one ``examples/mamujoco_train.py`` command with one torch thread; :func:`run_grid` runs
+them ``jobs`` at a time as subprocesses, fits each dataset's diffusion model first (one
+``examples/mamujoco_fit_diffusion.py`` command per dataset, side by side), skips finished runs and
+resumes interrupted ones (the train script does both from its run folder). :func:`grid_commands`
+gives the same commands for a cluster.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import os
+import shlex
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig, run_dir
+
+__all__ = ["grid_configs", "run_status", "train_command", "fit_command", "grid_commands", "run_grid"]
+
+REPO = Path(__file__).resolve().parents[2]
+TRAIN_SCRIPT = REPO / "examples" / "mamujoco_train.py"
+FIT_SCRIPT = REPO / "examples" / "mamujoco_fit_diffusion.py"
+
+
+def grid_configs(
+    datasets: Sequence[str],
+    methods: Sequence[str],
+    seeds: Sequence[int],
+    learners: Sequence[str] = ("maddpg_bc",),
+    **overrides,
+) -> list[MaMuJoCoTrainConfig]:
+    """One config per (dataset, learner, method, seed); ``overrides`` set the other fields of every run.
+
+    The BC-only learner has no use for synthetic data: it gets ``method="none"`` only.
+    """
+    out = []
+    for ds, learner, method, seed in itertools.product(datasets, learners, methods, seeds):
+        if learner == "bc" and method != "none":
+            continue
+        out.append(MaMuJoCoTrainConfig(dataset=ds, learner=learner, method=method, seed=seed, **overrides))
+    return out
+
+
+def run_status(cfg: MaMuJoCoTrainConfig) -> str:
+    """``"finished"``, ``"interrupted"`` (a checkpoint, no summary) or ``"new"``."""
+    folder = run_dir(cfg)
+    summary = folder / "summary.json"
+    if summary.exists():
+        try:
+            s = json.loads(summary.read_text())
+        except json.JSONDecodeError:
+            s = {}
+        if s.get("finished") and s.get("config", {}).get("updates") == cfg.updates:
+            return "finished"
+    return "interrupted" if (folder / "checkpoint.pt").exists() else "new"
+
+
+def _flags(cfg: MaMuJoCoTrainConfig, fields: Sequence[str] | None = None) -> list[str]:
+    default = MaMuJoCoTrainConfig()
+    args = []
+    for f in dataclasses.fields(cfg):
+        if fields is not None and f.name not in fields:
+            continue
+        value = getattr(cfg, f.name)
+        if fields is None and value == getattr(default, f.name):
+            continue
+        args += [f"--{f.name.replace('_', '-')}", str(value)]
+    return args
+
+
+def train_command(cfg: MaMuJoCoTrainConfig) -> list[str]:
+    """The ``examples/mamujoco_train.py`` command of one run (only the fields that differ from the defaults)."""
+    return [sys.executable, str(TRAIN_SCRIPT), *_flags(cfg)]
+
+
+def fit_command(cfg: MaMuJoCoTrainConfig) -> list[str]:
+    """The command that fits ``cfg``'s diffusion model (shared by every run on that dataset)."""
+    names = ["vault", "dataset", "scenario", "seq_len", "out_dir", "diffusion_path", "diffusion_fit_steps",
+             "diffusion_width", "sampler_steps", "device", "threads"]
+    return [sys.executable, str(FIT_SCRIPT), *_flags(cfg, names)]
+
+
+def _fits_needed(configs: Sequence[MaMuJoCoTrainConfig]) -> list[MaMuJoCoTrainConfig]:
+    seen, out = set(), []
+    for cfg in configs:
+        if cfg.method == "none" or run_status(cfg) == "finished":
+            continue
+        path = cfg.model_path()
+        if path in seen or (path.exists() and path.with_suffix(".json").exists()):
+            continue
+        seen.add(path)
+        out.append(cfg)
+    return out
+
+
+def grid_commands(configs: Sequence[MaMuJoCoTrainConfig]) -> list[str]:
+    """Shell lines: the diffusion fits first, then one line per run (``OMP_NUM_THREADS=1`` each)."""
+    lines = [f"OMP_NUM_THREADS=1 {shlex.join(fit_command(c))}" for c in _fits_needed(configs)]
+    lines += [f"OMP_NUM_THREADS=1 {shlex.join(train_command(c))}" for c in configs]
+    return lines
+
+
+def _run_pool(commands: list[tuple[list[str], Path]], jobs: int, on_exit) -> None:
+    """Run ``(command, log file)`` pairs ``jobs`` at a time; ``on_exit(command, returncode)`` for each."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    pending, running = list(commands), []
+    while pending or running:
+        while pending and len(running) < jobs:
+            cmd, log = pending.pop(0)
+            log.parent.mkdir(parents=True, exist_ok=True)
+            fh = open(log, "a")
+            running.append((subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT, env=env), fh, cmd))
+        time.sleep(1.0)
+        for item in list(running):
+            proc, fh, cmd = item
+            if proc.poll() is not None:
+                fh.close()
+                running.remove(item)
+                on_exit(cmd, proc.returncode)
+
+
+def run_grid(configs: Sequence[MaMuJoCoTrainConfig], jobs: int = 2, echo=print) -> dict:
+    """Fit the needed diffusion models, then run every unfinished config, ``jobs`` at a time.
+
+    Returns:
+        ``{"skipped": n, "ran": n, "failed": [commands]}``.
+    """
+    from tqdm.auto import tqdm
+
+    for line in grid_commands(configs):
+        echo(line)
+    failed = []
+    fits = _fits_needed(configs)
+    if fits:
+        echo(f"fitting {len(fits)} diffusion model(s) ...")
+
+        def fitted(cmd, rc):
+            echo(f"[fit rc={rc}] {shlex.join(cmd)}")
+            if rc != 0:
+                failed.append(shlex.join(cmd))
+
+        _run_pool([(fit_command(c), c.model_path().with_suffix(".log")) for c in fits], jobs, fitted)
+    todo = [c for c in configs if run_status(c) != "finished"]
+    bar = tqdm(total=len(todo), desc="runs")
+
+    def done(cmd, rc):
+        bar.update(1)
+        if rc != 0:
+            failed.append(shlex.join(cmd))
+            bar.write(f"[failed rc={rc}] {shlex.join(cmd)}")
+
+    _run_pool([(train_command(c), run_dir(c) / "stdout.log") for c in todo], jobs, done)
+    bar.close()
+    return {"skipped": len(configs) - len(todo), "ran": len(todo), "failed": failed}
