@@ -97,7 +97,10 @@ class MaMuJoCoTrainConfig:
         threads: torch intra-op threads of this run.
         out_dir: root of the run folders (``<out_dir>/<dataset>/<learner>-<method>/seed<k>``).
         diffusion_path: the fitted model (default ``<out_dir>/diffusion/<dataset>.pt``).
-        diffusion_fit_steps: fit steps when the model has to be fitted.
+        diffusion_fit_steps: fit steps when the model has to be fitted (3000 here; the paper trains
+            longer on a GPU).
+        diffusion_batch_size: windows per fit step (256 here; paper: 1000).
+        diffusion_lr: Adam learning rate of the fit.
         diffusion_width: U-Net width (paper: 16).
         sampler_steps: Heun steps (paper: 40).
         ratio: synthetic fraction α of each batch (paper Algorithm 2's mix ratio).
@@ -128,7 +131,9 @@ class MaMuJoCoTrainConfig:
     threads: int = 1
     out_dir: str = "runs/mamujoco"
     diffusion_path: str = ""
-    diffusion_fit_steps: int = 5000
+    diffusion_fit_steps: int = 3000
+    diffusion_batch_size: int = 256
+    diffusion_lr: float = 1e-3
     diffusion_width: int = 16
     sampler_steps: int = 40
     ratio: float = 0.5
@@ -226,7 +231,8 @@ def evaluate_actor(actor: GRUActor, env, episodes: int) -> list[float]:
 def diffusion_config(cfg: MaMuJoCoTrainConfig) -> DiffusionConfig:
     """Horizon ``seq_len + 1`` (every synthetic step of a learner window has its successor), paper sizes."""
     return DiffusionConfig(horizon=cfg.seq_len + 1, unet=UNet1DConfig(dim=cfg.diffusion_width),
-                           sampler=HeunSamplerConfig(num_steps=cfg.sampler_steps))
+                           sampler=HeunSamplerConfig(num_steps=cfg.sampler_steps),
+                           batch_size=cfg.diffusion_batch_size, lr=cfg.diffusion_lr)
 
 
 def fit_or_load_diffusion(cfg: MaMuJoCoTrainConfig, data=None, progress: bool = True) -> tuple[TrajectoryDiffusion, dict]:
@@ -240,7 +246,10 @@ def fit_or_load_diffusion(cfg: MaMuJoCoTrainConfig, data=None, progress: bool = 
     device = resolve_device(cfg.device)
     if path.exists() and done_marker.exists():
         info = json.loads(done_marker.read_text())
-        return TrajectoryDiffusion.load(path, device=device), {**info, "fitted_now": False}
+        model = TrajectoryDiffusion.load(path, device=device)
+        if data is not None:  # index the data (the normaliser stays as fitted): the adaptive λ's realism
+            model.prepare_data(data)  # check learns its observation/state map from them
+        return model, {**info, "fitted_now": False}
     data = load_windows(cfg) if data is None else data
     t0 = time.perf_counter()
     gen = torch.Generator().manual_seed(12345)
@@ -253,10 +262,13 @@ def fit_or_load_diffusion(cfg: MaMuJoCoTrainConfig, data=None, progress: bool = 
             model = TrajectoryDiffusion.from_data(data, diffusion_config(cfg), device=device)
             model.fit(steps=cfg.diffusion_fit_steps, generator=gen, checkpoint_path=path, progress=progress)
     info = {"path": str(path), "fit_steps": cfg.diffusion_fit_steps, "fit_seconds": time.perf_counter() - t0,
-            "dataset": cfg.dataset, "horizon": cfg.seq_len + 1, "width": cfg.diffusion_width}
+            "dataset": cfg.dataset, "horizon": cfg.seq_len + 1, "width": cfg.diffusion_width,
+            "batch_size": cfg.diffusion_batch_size, "lr": cfg.diffusion_lr}
     done_marker.write_text(json.dumps(info, indent=1))
     # every run samples from the model as loaded from the file, the one that fitted it included
-    return TrajectoryDiffusion.load(path, device=device), {**info, "fitted_now": True}
+    model = TrajectoryDiffusion.load(path, device=device)
+    model.prepare_data(data)
+    return model, {**info, "fitted_now": True}
 
 
 # ------------------------------------------------------------------ the run
@@ -373,6 +385,10 @@ class _Run:
 
     def _log_refresh(self, old_pool, seconds: float) -> None:
         entry = {"step": self.step, "seconds": seconds, "pool_logp": self._pool_log_likelihood(self.transform._windows)}
+        last = getattr(self.transform.source, "last_round", None) or {}
+        for key in ("guidance_scale", "probe_seconds", "grid", "log_likelihood", "realism"):
+            if key in last:
+                entry[key] = last[key]
         if old_pool is not None:
             entry["stale_pool_logp"] = self._pool_log_likelihood(old_pool)
         entry["real_logp"] = self._real_log_likelihood()

@@ -83,7 +83,7 @@ def train_command(cfg: MaMuJoCoTrainConfig) -> list[str]:
 def fit_command(cfg: MaMuJoCoTrainConfig) -> list[str]:
     """The command that fits ``cfg``'s diffusion model (shared by every run on that dataset)."""
     names = ["vault", "dataset", "scenario", "seq_len", "out_dir", "diffusion_path", "diffusion_fit_steps",
-             "diffusion_width", "sampler_steps", "device", "threads"]
+             "diffusion_batch_size", "diffusion_lr", "diffusion_width", "sampler_steps", "device", "threads"]
     return [sys.executable, str(FIT_SCRIPT), *_flags(cfg, names)]
 
 
