@@ -154,3 +154,22 @@ def test_example_seed_changes_the_curves(tmp_path):
     finally:
         torch.set_num_threads(threads)
     assert paths[0] != paths[1]
+
+
+def test_from_data_seed_initialises_weights_without_touching_the_global_rng():
+    from helpers import random_episodes
+    from tiny_models import tiny_config
+
+    from torchrl_coda.diffusion import TrajectoryDiffusion
+
+    data = random_episodes(4, 10, generator=torch.Generator().manual_seed(0))
+    torch.manual_seed(123)
+    before = torch.get_rng_state()
+    a = TrajectoryDiffusion.from_data(data, tiny_config(5), seed=7)
+    assert torch.equal(torch.get_rng_state(), before)
+    b = TrajectoryDiffusion.from_data(data, tiny_config(5), seed=7)
+    c = TrajectoryDiffusion.from_data(data, tiny_config(5), seed=8)
+    for (k, pa), pb, pc in zip(a.denoiser.state_dict().items(), b.denoiser.state_dict().values(),
+                               c.denoiser.state_dict().values()):
+        assert torch.equal(pa, pb), k
+    assert any(not torch.equal(pa, pc) for pa, pc in zip(a.denoiser.parameters(), c.denoiser.parameters()))

@@ -93,7 +93,8 @@ class TrajectoryDiffusion(torch.nn.Module):
     """
 
     def __init__(self, layout: TrajectoryLayout, config: DiffusionConfig | None = None,
-                 sigma_data: float | None = None, device: str | torch.device | None = None):
+                 sigma_data: float | None = None, device: str | torch.device | None = None,
+                 seed: int | None = None):
         super().__init__()
         dev = resolve_device(device)
         self.layout = layout
@@ -101,7 +102,10 @@ class TrajectoryDiffusion(torch.nn.Module):
         c = layout.num_channels
         sd = sigma_data or self.config.sigma_data or math.pi / math.sqrt(3.0)
         self.normalizer = CDFNormalizer(c, self.config.num_knots)
-        net = TemporalUNet1D(c, self.config.horizon, self.config.cond_dim, self.config.unet)
+        with torch.random.fork_rng(devices=[], enabled=seed is not None):
+            if seed is not None:  # weight initialisation from its own seed, global RNG untouched
+                torch.manual_seed(seed)
+            net = TemporalUNet1D(c, self.config.horizon, self.config.cond_dim, self.config.unet)
         self.denoiser = EDMPrecond(net, sd)
         self.ema = make_ema(self.denoiser, self.config.ema_decay)
         self.to(dev)
@@ -115,7 +119,7 @@ class TrajectoryDiffusion(torch.nn.Module):
     @classmethod
     def from_data(cls, data, config: DiffusionConfig | None = None,
                   keys: TransitionKeys | None = None, *, device: str | torch.device | None = None,
-                  **bounds) -> "TrajectoryDiffusion":
+                  seed: int | None = None, **bounds) -> "TrajectoryDiffusion":
         """A model whose layout and normaliser come from offline transitions (flat ``[T]``).
 
         Args:
@@ -123,6 +127,7 @@ class TrajectoryDiffusion(torch.nn.Module):
             config: the model config.
             keys: field names (default group ``"agent"``, state ``"state"``).
             device: where the model lives (see the class docstring).
+            seed: seed of the weight initialisation (``None``: torch's global RNG).
             **bounds: ``action_low`` / ``action_high`` (default ``[-1, 1]``).
         """
         td = _flat_transitions(data)
@@ -130,7 +135,7 @@ class TrajectoryDiffusion(torch.nn.Module):
             raise ValueError("the dataset is empty (no transitions); pass a non-empty dataset")
         flat = td.reshape(-1) if td.batch_dims == 2 else td
         layout = TrajectoryLayout.from_tensordict(flat, keys, **bounds)
-        model = cls(layout, config, device=device)
+        model = cls(layout, config, device=device, seed=seed)
         model.prepare_data(td)
         return model
 

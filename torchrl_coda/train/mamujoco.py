@@ -258,8 +258,8 @@ def fit_or_load_diffusion(cfg: MaMuJoCoTrainConfig, data=None, progress: bool = 
             model = TrajectoryDiffusion.load(path, device=device)
             model.fit(data, resume_from=path, checkpoint_path=path, progress=progress)
         else:
-            torch.manual_seed(12345)  # weight initialisation: the same model whichever run fits it
-            model = TrajectoryDiffusion.from_data(data, diffusion_config(cfg), device=device)
+            # weight initialisation from a fixed seed: the same model whichever run fits it
+            model = TrajectoryDiffusion.from_data(data, diffusion_config(cfg), device=device, seed=12345)
             model.fit(steps=cfg.diffusion_fit_steps, generator=gen, checkpoint_path=path, progress=progress)
     info = {"path": str(path), "fit_steps": cfg.diffusion_fit_steps, "fit_seconds": time.perf_counter() - t0,
             "dataset": cfg.dataset, "horizon": cfg.seq_len + 1, "width": cfg.diffusion_width,
