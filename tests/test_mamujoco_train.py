@@ -33,7 +33,7 @@ def tiny_vault(tmp_path_factory):
 def tiny(tiny_vault, tmp_path, **kw):
     base = dict(vault=tiny_vault, dataset="Tiny", updates=6, batch_size=4, seq_len=5, eval_every=6,
                 eval_episodes=1, env_max_steps=20, log_every=2, checkpoint_every=3, out_dir=str(tmp_path / "runs"),
-                diffusion_fit_steps=5, sampler_steps=3, pool_size=8, refresh_every=3)
+                diffusion_fit_steps=5, sampler_steps=3, pool_size=8, refresh_every=3, guidance_scale="auto")
     base.update(kw)
     return MaMuJoCoTrainConfig(**base)
 
@@ -58,6 +58,12 @@ def test_each_method_smoke_run(tiny_vault, tmp_path, method, learner):
         assert all(math.isfinite(r["pool_logp"]) for r in s["refreshes"])
         assert "q_data_synthetic" in s["history"][-1] and "q_data_real" in s["history"][-1]
         assert s["diffusion"]["fit_steps"] == 5
+        scales = [r.get("guidance_scale") for r in s["refreshes"]]
+        if method == "coda":  # the adaptive choice of every round is logged, with its realism check
+            assert all(v is not None and v >= 0 for v in scales)
+            assert all(r["realism"] is not None for r in s["refreshes"])
+        else:  # "diffusion" is unguided whatever --guidance-scale says
+            assert scales == [None, None]
     # finished: running it again returns the same summary without training
     assert train_mamujoco(cfg, progress=False)["seconds"] == s["seconds"]
 

@@ -302,10 +302,12 @@ class _Run:
         self.guidance = None
         if cfg.method != "none":
             model, self.diffusion_info = fit_or_load_diffusion(cfg, self.data, progress=False)
+            guided = cfg.method == "coda"
             scale = cfg.guidance_scale if cfg.guidance_scale == "auto" else float(cfg.guidance_scale)
             self.transform = CODATransform(
-                model, self.actor if cfg.method == "coda" else None, ratio=cfg.ratio,
-                refresh_every=cfg.refresh_every, num_trajectories=cfg.pool_size, guidance_scale=scale,
+                model, self.actor if guided else None, ratio=cfg.ratio,
+                refresh_every=cfg.refresh_every, num_trajectories=cfg.pool_size,
+                guidance_scale=scale if guided else 0.0,  # "diffusion": unguided (SynthER-style)
                 generator=torch.Generator().manual_seed(cfg.seed),
             )
             self.data.append_transform(self.transform)
