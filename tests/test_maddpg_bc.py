@@ -116,6 +116,9 @@ def test_targets_bootstrap_from_next_step_and_stop_at_terminals():
     expected = r + 0.99 * q_next
     expected[:, 5] = r[:, 5]  # no bootstrap from a terminal step
     torch.testing.assert_close(y, expected)
+    # a terminal whose "done" copy is missing (e.g. a synthetic window) still resets the hidden state
+    data["next", "done"][:, 5] = False
+    torch.testing.assert_close(loss.bellman_targets(data)[0], expected)
 
 
 def test_truncation_inside_a_window_drops_that_target_and_resets_the_hidden_state():

@@ -104,7 +104,8 @@ def _as_window(td: TensorDictBase, keys) -> _Window:
     team = lambda r: r.reshape(*r.shape[: td.batch_dims], -1).mean(-1)  # [*B, N, 1] -> [*B]
     flag = lambda f: f.reshape(*f.shape[: td.batch_dims], -1).any(-1)
     if td.batch_dims == 2:
-        done, term = flag(get(keys.done)), flag(get(keys.terminated))
+        term = flag(get(keys.terminated))
+        done = flag(get(keys.done)) | term  # a terminal ends the episode even where "done" was not set
         reset = torch.zeros_like(done)
         reset[:, 1:] = done[:, :-1]  # a new episode starts after a done inside the window
         is_init = td.get(keys.is_init, None)
