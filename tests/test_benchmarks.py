@@ -1,0 +1,60 @@
+"""Smoke runs of the benchmark scripts with tiny settings."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _positive_rates(node, path=""):
+    """Every value under a key naming a rate (``updates_per_s``, ``rate``, ``best``) is a positive number."""
+    if isinstance(node, dict):
+        for k, v in node.items():
+            here = f"{path}.{k}"
+            if "updates_per_s" in k or k in ("rate", "best", "median_rate"):
+                values = v.values() if isinstance(v, dict) else (v if isinstance(v, list) else [v])
+                for x in values:
+                    for y in (x.values() if isinstance(x, dict) else (x if isinstance(x, list) else [x])):
+                        assert isinstance(y, (int, float)) and y > 0, (here, y)
+            _positive_rates(v, here)
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            _positive_rates(v, f"{path}[{i}]")
+
+
+def test_learner_benchmark_quick(tmp_path):
+    out = tmp_path / "learner.json"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "benchmarks" / "learner.py"), "--quick", "--threads", "1", "--out", str(out)],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r = json.loads(out.read_text())
+    for key in ("date", "machine", "notes", "settings", "table", "configs", "side_by_side", "coda", "targets"):
+        assert key in r, key
+    assert r["quick"] is True
+    assert r["machine"]["cpu_count"] == os.cpu_count() and r["machine"]["torch"] == torch.__version__
+    assert len(r["notes"]["load"]["getloadavg_before"]) == len(r["notes"]["load"]["getloadavg_after"]) == 3
+    assert sorted((c["batch"], c["threads"]) for c in r["configs"]) == [(32, 1), (256, 1)]
+    for c in r["configs"]:
+        assert len(c["matmul"]["repeats"]) == 2 * r["settings"]["repeats"]  # one before every timed repeat
+        for name in ("new", "baseline"):
+            arm = c[name]
+            assert len(arm["seconds_per_update"]) == r["settings"]["repeats"]
+            assert arm["flops_per_update"] > 0 and arm["floor_s"] > 0 and arm["ratio"] > 0
+        # the old learner does more matmul work per update (256x256 critics, a restarted target window)
+        assert c["baseline"]["flops_per_update"] > c["new"]["flops_per_update"]
+    side = r["side_by_side"]
+    assert side["processes"] == 2 and [p["threads"] for p in side["per_process"]] == [1, 1]
+    coda = r["coda"]
+    assert coda["transform"]["ratio"] == 0.5 and coda["transform"]["refresh_every"] == 2000
+    assert coda["diffusion"]["horizon"] == 21 and coda["diffusion"]["heun_steps"] == 40
+    assert all(t > 0 for t in coda["generation_round_s"]) and coda["ratio_coda_over_none"] > 0
+    assert len(r["table"]) == 2 * 2 + 2
+    _positive_rates(r)
