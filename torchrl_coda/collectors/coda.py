@@ -25,6 +25,17 @@ transitions go to its online part and are mixed with the offline data at its
 ``offline_fraction``; its ``sample`` concatenates both parts, so the synthetic rows are given
 exactly the keys of one offline sample (``like``; see :func:`conform_to`).
 
+Regeneration: by default every iteration generates a new batch (``refresh_every=1``). With
+``refresh_every=K`` and/or ``stale_nats`` (staleness-aware regeneration, see
+:class:`~torchrl_coda.replay.synthetic.RefreshSchedule`) an iteration reuses the last batch
+while it is fresh: it yields that batch again (a copy), or, with ``replay_buffer``, writes
+nothing and yields ``None``; a new batch is generated when the last one is ``K`` iterations
+old or when its mean log-likelihood per action entry under the current policy (a probe of
+``stale_probe`` windows, the guidance's log-density) has fallen by more than ``stale_nats``
+since it was generated, checked every ``stale_check_every`` iterations (one actor forward on
+the probe each). ``collector.last_refresh`` records each generation and its cause
+(``"first"``, ``"period"``, ``"stale"``), ``collector.num_refreshes`` counts them.
+
 Frames: the counter advances by ``frames_per_batch`` per batch (so ``len(collector) ==
 ceil(total_frames / frames_per_batch)``, as for the stock collector); a batch holds
 ``n * H >= frames_per_batch`` window steps (``collector.frames_per_batch``), of which about
@@ -34,6 +45,7 @@ ceil(total_frames / frames_per_batch)``, as for the stock collector); a batch ho
 from __future__ import annotations
 
 import math
+import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
@@ -47,6 +59,7 @@ from torchrl_coda.diffusion.guidance import PolicyGuidance
 from torchrl_coda.diffusion.model import TrajectoryDiffusion
 from torchrl_coda.replay.synthetic import (
     AdaptiveScale,
+    RefreshSchedule,
     SyntheticConfig,
     SyntheticSource,
     conform_to,
@@ -70,6 +83,13 @@ class CODACollectorConfig:
             per batch (one generation round) from a probe of a log grid.
         schedule: guidance schedule name (default ``"cosine"``, see ``guidance_schedule``).
         cfg_scale: CFG weight ``w`` when a ``condition`` is used (paper: 1.0).
+        refresh_every: generate a new batch once the last one is this many iterations old
+            (default 1: every iteration; ``None``: only when stale).
+        stale_nats: also generate when the last batch's mean log-likelihood per action entry
+            under the current policy has fallen by more than this since its generation
+            (``None``: off).
+        stale_check_every: iterations between staleness checks (one actor forward each).
+        stale_probe: windows of the batch in the staleness probe.
     """
 
     frames_per_batch: int
@@ -77,6 +97,10 @@ class CODACollectorConfig:
     guidance_scale: float | str | AdaptiveScale = 1.0
     schedule: str = "cosine"
     cfg_scale: float = 1.0
+    refresh_every: int | None = 1
+    stale_nats: float | None = None
+    stale_check_every: int = 1
+    stale_probe: int = 64
 
     def __post_init__(self):
         if self.frames_per_batch < 1:
@@ -84,6 +108,8 @@ class CODACollectorConfig:
         if self.total_frames == 0 or self.total_frames < -1:
             raise ValueError(f"total_frames must be > 0 or -1 (endless), got {self.total_frames}")
         resolve_guidance_scale(self.guidance_scale)  # a number, "auto" or an AdaptiveScale
+        if self.refresh_every is not None and self.refresh_every < 1:
+            raise ValueError(f"refresh_every must be >= 1 or None, got {self.refresh_every}")
 
 
 class CODACollector(BaseCollector):
@@ -116,6 +142,18 @@ class CODACollector(BaseCollector):
         generator: the randomness of the sampler (shared with ``source`` if both exist).
         device: device of the yielded/written batches (``None``: the model's).
         postproc: optional ``TensorDict -> TensorDict`` applied to each batch.
+        refresh_every: iterations a generated batch is reused for (default 1: a new batch
+            every iteration, as the stock collector; ``None``: only when stale).
+        stale_nats: staleness threshold, nats per action entry (``None``: off; needs policy
+            guidance). See the module docstring.
+        stale_check_every: iterations between staleness checks (one actor forward on the probe).
+        stale_probe: windows of the batch in the staleness probe.
+
+    Attributes:
+        num_refreshes: batches generated so far.
+        last_refresh: the last generation: step (iteration), cause, seconds, the probe's
+            log-likelihoods (:class:`~torchrl_coda.replay.synthetic.RefreshSchedule`).
+        last_check: the last staleness check.
     """
 
     def __init__(
@@ -136,9 +174,14 @@ class CODACollector(BaseCollector):
         generator: torch.Generator | None = None,
         device: torch.device | str | None = None,
         postproc: Callable[[TensorDictBase], TensorDictBase] | None = None,
+        refresh_every: int | None = 1,
+        stale_nats: float | None = None,
+        stale_check_every: int = 1,
+        stale_probe: int = 64,
     ):
         super().__init__()
-        self.config = CODACollectorConfig(frames_per_batch, total_frames, guidance_scale, schedule, cfg_scale)
+        self.config = CODACollectorConfig(frames_per_batch, total_frames, guidance_scale, schedule, cfg_scale,
+                                          refresh_every, stale_nats, stale_check_every, stale_probe)
         if source is None:
             if model is None:
                 raise ValueError("CODACollector needs a model (or a SyntheticSource via source=)")
@@ -156,6 +199,10 @@ class CODACollector(BaseCollector):
                 generator.manual_seed(seed)
         source.generator = generator
         self.source = source
+        self.schedule = RefreshSchedule(source, refresh_every=refresh_every, stale_nats=stale_nats,
+                                        stale_check_every=stale_check_every, stale_probe=stale_probe)
+        self.num_refreshes = 0
+        self._windows: TensorDictBase | None = None
         self.generator = generator
         self.horizon = source.model.config.horizon
         self.windows_per_batch = math.ceil(frames_per_batch / self.horizon)
@@ -231,7 +278,36 @@ class CODACollector(BaseCollector):
         else:
             raise TypeError(f"cannot take weights from a {type(src).__name__}")
 
+    @property
+    def last_refresh(self) -> dict | None:
+        """The last generation and its cause (``RefreshSchedule.last_refresh``)."""
+        return self.schedule.last_refresh
+
+    @property
+    def last_check(self) -> dict | None:
+        """The last staleness check (``RefreshSchedule.last_check``)."""
+        return self.schedule.last_check
+
+    @property
+    def _reuses(self) -> bool:
+        """Whether a batch can serve more than one iteration."""
+        return self.schedule.refresh_every != 1
+
     # ------------------------------------------------------------------ iteration
+    def _next_windows(self) -> tuple[TensorDictBase, bool]:
+        """This iteration's windows and whether they were generated now (else reused)."""
+        cause = self.schedule.due(self._iter, self._windows)
+        if cause is None:
+            return self._windows.clone(), False
+        previous = self._windows
+        t0 = time.perf_counter()
+        windows = self._batch()
+        seconds = time.perf_counter() - t0
+        self._windows = windows
+        self.num_refreshes += 1
+        self.schedule.refreshed(self._iter, cause, windows, seconds, self.num_refreshes, previous)
+        return (windows.clone() if self._reuses else windows), True
+
     def _batch(self) -> TensorDictBase:
         windows = self.source.generate_windows(self.windows_per_batch)
         n, h = windows.shape
@@ -246,10 +322,14 @@ class CODACollector(BaseCollector):
             self._iter += 1
             if self.pre_collect_hook is not None:
                 self.pre_collect_hook()
-            windows = self._batch()
+            windows, new = self._next_windows()
             self._frames += self.requested_frames_per_batch
+            if self.replay_buffer is not None and not new:
+                yield None  # the buffer already holds this batch: nothing new to write
+                continue
             valid = valid_transitions(windows)
-            self.num_transitions += valid.numel()
+            if new:
+                self.num_transitions += valid.numel()
             out = valid if self.replay_buffer is not None else windows
             if self.like is not None:
                 out = conform_to(out, self.like)
@@ -280,13 +360,19 @@ class CODACollector(BaseCollector):
         return int(seed)
 
     def state_dict(self) -> OrderedDict:
-        """Frames/iteration counters and the generator state (not the policy or model weights)."""
+        """Counters, the generator and refresh-schedule state (not the policy or model weights).
+
+        When a batch can be reused (``refresh_every != 1``) the last batch is saved too.
+        """
         return OrderedDict(
             frames=self._frames,
             iter=self._iter,
             traj_count=self._traj_count,
             num_transitions=self.num_transitions,
             generator=self.generator.get_state(),
+            num_refreshes=self.num_refreshes,
+            schedule=self.schedule.state_dict(),
+            windows=self._windows if self._reuses else None,
         )
 
     def load_state_dict(self, state_dict: Mapping, **kwargs) -> None:
@@ -297,6 +383,12 @@ class CODACollector(BaseCollector):
         self.num_transitions = int(state_dict.get("num_transitions", 0))
         if state_dict.get("generator") is not None:
             self.generator.set_state(state_dict["generator"])
+        self.num_refreshes = int(state_dict.get("num_refreshes", 0))
+        self._windows = state_dict.get("windows")
+        if "schedule" in state_dict:
+            self.schedule.load_state_dict(state_dict["schedule"])
+        if self._windows is None:  # nothing to reuse: the next iteration generates
+            self.schedule.refreshed_at = None
 
     def shutdown(self, timeout: float | None = None, close_env: bool = True,
                  raise_on_error: bool = True) -> None:

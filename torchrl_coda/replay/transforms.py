@@ -2,12 +2,20 @@
 
 Appended to a ``ReplayBuffer`` / ``TensorDictReplayBuffer`` holding offline data, it replaces a
 fraction ``ratio`` (alpha) of every sampled batch with synthetic transitions drawn from a pool
-that is regenerated for the *live* policy every ``refresh_every`` samples::
+that is regenerated for the *live* policy every ``refresh_every`` samples (and, with
+``stale_nats``, as soon as the pool has gone stale for the current policy)::
 
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(n), batch_size=256)
     rb.extend(offline_data)
     rb.append_transform(CODATransform(model, actor, ratio=0.5, refresh_every=1000))
     batch = rb.sample()          # same keys and batch size; batch["synthetic"] marks the new rows
+
+Staleness-aware regeneration: ``CODATransform(..., stale_nats=0.01, stale_check_every=10)``
+also regenerates when the pool's mean log-likelihood per action entry under the current policy
+(the guidance's log-density on a fixed probe of the pool) has fallen by more than 0.01 nats
+since generation (:class:`~torchrl_coda.replay.synthetic.RefreshSchedule`). Every refresh and
+its cause (``"first"``, ``"period"``, ``"stale"``, ``"manual"``) is in ``transform.last_refresh``,
+the last check in ``transform.last_check``.
 
 Batches of transitions ``[B]`` get synthetic transitions; batches of windows ``[B, L]`` (e.g.
 from ``SliceSampler``) get synthetic windows (``L <= H - 1``, H the model horizon, so every
@@ -23,6 +31,7 @@ in the buffer's ``state_dict`` (which holds the pool and the counters instead).
 
 from __future__ import annotations
 
+import time
 from typing import Callable
 
 import torch
@@ -34,6 +43,7 @@ from torchrl_coda.diffusion.guidance import PolicyGuidance
 from torchrl_coda.diffusion.model import TrajectoryDiffusion
 from torchrl_coda.replay.synthetic import (
     AdaptiveScale,
+    RefreshSchedule,
     SyntheticConfig,
     SyntheticSource,
     conform_to,
@@ -73,8 +83,9 @@ class CODATransform(Transform):
         model: trained :class:`TrajectoryDiffusion` (or pass ``source=``).
         policy: the live actor for policy guidance (``None``: no policy guidance).
         ratio: fraction alpha of each batch replaced by synthetic rows, in ``[0, 1]``.
-        refresh_every: regenerate the pool every this many ``sample()`` calls (paper: every
-            4 epochs; PGD: every 10k updates). The first sample always generates.
+        refresh_every: regenerate the pool once it has served this many ``sample()`` calls
+            (paper: every 4 epochs; PGD: every 10k updates); ``None``: no fixed period (only
+            with ``stale_nats``, or a pool generated once). The first sample always generates.
         guidance_scale: lambda of :class:`PolicyGuidance`; ``"auto"`` (or an
             :class:`~torchrl_coda.replay.synthetic.AdaptiveScale`) chooses lambda at every
             refresh from a probe of a log grid (likelihood peak, realism kept); the choice is in
@@ -85,6 +96,18 @@ class CODATransform(Transform):
         cfg_scale: CFG weight when ``condition`` is given.
         source: a ready :class:`SyntheticSource` (replaces the arguments above).
         generator: randomness of the row choice and of the sampler.
+        stale_nats: also regenerate when the pool's mean log-likelihood per action entry under
+            the current policy has fallen by more than this many nats since the pool was
+            generated (needs policy guidance; ``None``: off, the fixed period only).
+        stale_check_every: check staleness every this many ``sample()`` calls after a refresh;
+            each check costs one forward of the actor on the probe (no sampling).
+        stale_probe: windows of the pool in the probe (its first ones).
+
+    Attributes:
+        num_samples, num_refreshes: ``sample()`` calls and pool generations so far.
+        last_refresh: the last refresh and its cause (see
+            :class:`~torchrl_coda.replay.synthetic.RefreshSchedule`; ``None`` before the first).
+        last_check: the last staleness check (``None`` before the first).
     """
 
     def __init__(
@@ -93,7 +116,7 @@ class CODATransform(Transform):
         policy=None,
         *,
         ratio: float = 0.5,
-        refresh_every: int = 1000,
+        refresh_every: int | None = 1000,
         guidance_scale: float | str | AdaptiveScale = 1.0,
         schedule: str = "cosine",
         condition: Callable[[], torch.Tensor] | None = None,
@@ -101,12 +124,15 @@ class CODATransform(Transform):
         cfg_scale: float = 1.0,
         source: SyntheticSource | None = None,
         generator: torch.Generator | None = None,
+        stale_nats: float | None = None,
+        stale_check_every: int = 1,
+        stale_probe: int = 64,
     ):
         super().__init__(in_keys=[], out_keys=[SYNTHETIC])
         if not 0.0 <= float(ratio) <= 1.0:
             raise ValueError(f"CODATransform ratio must be in [0, 1], got {ratio}")
-        if refresh_every < 1:
-            raise ValueError(f"CODATransform refresh_every must be >= 1, got {refresh_every}")
+        if refresh_every is not None and refresh_every < 1:
+            raise ValueError(f"CODATransform refresh_every must be >= 1 or None, got {refresh_every}")
         if source is None:
             if model is None:
                 raise ValueError("CODATransform needs a model (or a SyntheticSource via source=)")
@@ -124,8 +150,9 @@ class CODATransform(Transform):
             )
         # plain attributes, not submodules: eval()/state_dict() of the buffer must not reach them
         self.__dict__["source"] = source
+        self.__dict__["schedule"] = RefreshSchedule(source, refresh_every=refresh_every, stale_nats=stale_nats,
+                                                    stale_check_every=stale_check_every, stale_probe=stale_probe)
         self.ratio = float(ratio)
-        self.refresh_every = int(refresh_every)
         self.generator = generator
         self.num_samples = 0
         self.num_refreshes = 0
@@ -136,12 +163,43 @@ class CODATransform(Transform):
     def policy(self):
         return self.source.policy
 
+    @property
+    def refresh_every(self) -> int | None:
+        return self.schedule.refresh_every
+
+    @refresh_every.setter
+    def refresh_every(self, value: int | None) -> None:
+        if value is not None and int(value) < 1:
+            raise ValueError(f"CODATransform refresh_every must be >= 1 or None, got {value}")
+        self.schedule.refresh_every = None if value is None else int(value)
+
+    @property
+    def last_refresh(self) -> dict | None:
+        """The last refresh: step, cause, seconds, pool log-likelihoods (``RefreshSchedule``)."""
+        return self.schedule.last_refresh
+
+    @property
+    def last_check(self) -> dict | None:
+        """The last staleness check (``RefreshSchedule.last_check``)."""
+        return self.schedule.last_check
+
     # -------------------------------------------------------------- pool
-    def refresh(self) -> None:
-        """Regenerate the synthetic pool for the current policy now."""
+    def refresh(self, cause: str | None = None) -> None:
+        """Regenerate the synthetic pool for the current policy now.
+
+        Args:
+            cause: recorded in :attr:`last_refresh` (default ``"first"`` when there is no pool
+                yet, else ``"manual"``).
+        """
+        if cause is None:
+            cause = "first" if self._windows is None else "manual"
+        previous = self._windows
+        t0 = time.perf_counter()
         self._windows = self.source.generate_windows()
+        seconds = time.perf_counter() - t0
         self._transitions = valid_transitions(self._windows)
         self.num_refreshes += 1
+        self.schedule.refreshed(self.num_samples, cause, self._windows, seconds, self.num_refreshes, previous)
 
     def _pool_for(self, batch: TensorDictBase) -> TensorDictBase:
         if batch.batch_dims == 1:
@@ -159,8 +217,9 @@ class CODATransform(Transform):
     # -------------------------------------------------------------- transform API
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """On ``sample()``: replace ``round(ratio * B)`` random rows by synthetic rows."""
-        if self.num_samples % self.refresh_every == 0 or self._windows is None:
-            self.refresh()
+        cause = self.schedule.due(self.num_samples, self._windows)
+        if cause is not None:
+            self.refresh(cause)
         self.num_samples += 1
         b = tensordict.shape[0]
         k = int(round(self.ratio * b))
@@ -203,6 +262,7 @@ class CODATransform(Transform):
             "num_refreshes": self.num_refreshes,
             "windows": self._windows,
             "generator": None if self.generator is None else self.generator.get_state(),
+            "schedule": self.schedule.state_dict(),
         }
 
     def set_extra_state(self, state: dict) -> None:
@@ -212,8 +272,16 @@ class CODATransform(Transform):
         self._transitions = None if self._windows is None else valid_transitions(self._windows)
         if state.get("generator") is not None and self.generator is not None:
             self.generator.set_state(state["generator"])
+        if "schedule" in state:
+            self.schedule.load_state_dict(state["schedule"])
+        else:  # a checkpoint from before staleness: the pool was made at the last period boundary
+            every, n = self.schedule.refresh_every or 1, self.num_samples
+            at = None if self._windows is None else (max(n - 1, 0) // every) * every
+            self.schedule.load_state_dict({"refreshed_at": at})
 
     def __repr__(self) -> str:
-        return (f"{type(self).__name__}(ratio={self.ratio}, refresh_every={self.refresh_every}, "
+        stale = "" if self.schedule.stale_nats is None else (
+            f"stale_nats={self.schedule.stale_nats}, stale_check_every={self.schedule.stale_check_every}, ")
+        return (f"{type(self).__name__}(ratio={self.ratio}, refresh_every={self.refresh_every}, {stale}"
                 f"guidance={self.source.guidance!r}, adaptive={self.source.adaptive is not None}, "
                 f"conditional={self.source.condition is not None})")
