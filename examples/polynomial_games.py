@@ -9,8 +9,19 @@ SGD lr 0.1, grad clip 1, batch 64) from a TorchRL replay buffer of offline joint
   coda_cfg             + CODA: CFG on the *current* joint action theta (DESIGN §5)
   coda_guidance        + CODA: policy guidance toward the current actor (paper Algorithm 1)
 
-The synthetic pool is regenerated from the current policy every ``refresh_every`` updates and
-mixed into each batch at ratio ``ratio`` by :class:`torchrl_coda.CODATransform`. For the
+The synthetic pool is regenerated from the current policy every ``coda_refresh_every`` updates
+for the CODA methods (``refresh_every`` for the baselines, whose pools do not follow the policy)
+and mixed into each batch at ratio ``ratio`` by :class:`torchrl_coda.CODATransform`.
+
+Refresh period and stability. Between refreshes a CODA pool is pinned to the policy of its
+refresh, so each agent best-responds to where its teammate *was*. Linearised at the origin of
+twin peaks (learning rate eta, q = (1 - 2 A eta)^K over a period of K updates, C / 2A = 2.5) the
+antisymmetric mode a_x = -a_y is multiplied by 3.5 q - 2.5 per refresh: the guided path is stable
+only for q > 3/7, i.e. K < ln(7/3) / -ln(1 - 2 A eta) (about K eta < ln(7/3) / 2 ~= 0.42): K <= 3
+at eta = 0.1, the default. With K = 10 the return fell to about -1 after every refresh and the
+path zig-zagged across the origin for 170-220 updates. ``stale_nats`` adds
+staleness-aware regeneration (policy guidance only): the pool is also regenerated as soon as its
+log-likelihood per action entry under the current policy has fallen by that many nats. For the
 baselines the script prints the analytic BRUD point of their training data (DESIGN §7) beside
 what the run reached.
 
@@ -51,10 +62,11 @@ from torchrl_coda.envs import (
 from torchrl_coda.modules import BiasActor, KnownRewardCritic
 from torchrl_coda.objectives import MADDPGLoss
 from torchrl_coda.replay.synthetic import SyntheticConfig, SyntheticSource
-from torchrl_coda.train import BiasTrainConfig, train_bias_actor
+from torchrl_coda.train import BiasTrainConfig, largest_return_drop, train_bias_actor, updates_to_optimum
 from torchrl_coda.utils import resolve_device
 
 METHODS = ("none", "unconditional", "return_conditioned", "coda_cfg", "coda_guidance")
+OPTIMUM_TOL = 1e-3  # "reached the optimum": |R - R*| <= 1e-3
 
 
 @dataclass
@@ -71,10 +83,14 @@ class Config:
     diffusion_lr: float = 1e-2  # paper: 1e-2
     diffusion_width: int = 32  # paper: U-Net embedding 32
     sampler_steps: int = 20
-    learner_steps: int = 300
+    learner_steps: int = 300  # updates of the baselines (they drift slowly to their BRUD points)
+    coda_learner_steps: int = 100  # updates of the CODA methods: at K = 3 they converge in < 50
     batch_size: int = 64
     lr: float = 0.1
-    refresh_every: int = 10  # learner updates between regenerations
+    refresh_every: int = 10  # updates between regenerations, baselines (pools that ignore the policy)
+    coda_refresh_every: int = 3  # updates between regenerations, CODA: stable iff (1 - 2 lr)^K > 3/7
+    stale_nats: float | None = None  # coda_guidance: also regenerate when the pool is this stale
+    stale_check_every: int = 1  # updates between staleness checks (one actor forward each)
     num_synthetic: int = 256  # trajectories per regeneration
     ratio: float = 1.0  # alpha: synthetic fraction of each batch
     guidance_scale: float = 2.0  # lambda; the action block has only 2 dims here
@@ -93,7 +109,7 @@ class Config:
         if bad:
             raise ValueError(f"unknown methods {bad}; choose from {METHODS}")
         if self.quick:
-            self.seeds, self.diffusion_steps, self.learner_steps = 1, 60, 40
+            self.seeds, self.diffusion_steps, self.learner_steps, self.coda_learner_steps = 1, 60, 40, 40
             self.num_synthetic, self.sampler_steps, self.tail = 64, 8, 10
 
 
@@ -168,19 +184,26 @@ def run_one(game, method, data, models, cfg: Config, seed: int) -> dict:
             high = torch.quantile(data["next", "agent", "reward"][:, 0, 0], cfg.return_quantile)
             source = SyntheticSource(models["return"], condition=lambda: high.view(1), config=syn,
                                      generator=gen)
-        transform = CODATransform(source=source, ratio=cfg.ratio, refresh_every=cfg.refresh_every,
-                                  generator=gen)
+        coda = method in ("coda_cfg", "coda_guidance")
+        stale = cfg.stale_nats if method == "coda_guidance" else None
+        transform = CODATransform(source=source, ratio=cfg.ratio,
+                                  refresh_every=cfg.coda_refresh_every if coda else cfg.refresh_every,
+                                  generator=gen, stale_nats=stale, stale_check_every=cfg.stale_check_every)
         rb.append_transform(transform)
-    seen = []
+    seen, refreshes = [], []
 
     def batches(batch_size, g):
         batch = rb.sample()
         seen.append(batch["agent", "action"][:, :, 0].detach())
+        r = None if transform is None else transform.last_refresh
+        if r is not None and r["step"] == transform.num_samples - 1:  # refreshed for this update
+            refreshes.append({"update": r["step"], "cause": r["cause"], "drop": r["drop"]})
         return batch
 
+    steps = cfg.coda_learner_steps if method in ("coda_cfg", "coda_guidance") else cfg.learner_steps
     t0 = time.perf_counter()
     res = train_bias_actor(actor, loss, batches,
-                           BiasTrainConfig(steps=cfg.learner_steps, batch_size=cfg.batch_size, lr=cfg.lr),
+                           BiasTrainConfig(steps=steps, batch_size=cfg.batch_size, lr=cfg.lr),
                            reward=game.reward, generator=gen)
     seconds = time.perf_counter() - t0
     thetas = res.thetas
@@ -193,6 +216,10 @@ def run_one(game, method, data, models, cfg: Config, seed: int) -> dict:
         "thetas": thetas.tolist(),
         "returns": res.returns.tolist(),
         "seconds": seconds,
+        "num_refreshes": len(refreshes),
+        "refreshes": refreshes,
+        "updates_to_optimum": updates_to_optimum(res.returns, game.optimal_return, OPTIMUM_TOL),
+        "largest_return_drop": largest_return_drop(res.returns),
     }
     if method in ("none", "unconditional"):
         trained_on = torch.cat(seen)  # everything the learner saw: its training data
@@ -236,6 +263,9 @@ def run_game(name: str, cfg: Config) -> dict:
         m["final_return"] = [s["final_return"] for s in m["seeds"]]
         m["final_theta"] = [s["final_theta"] for s in m["seeds"]]
         m["seconds"] = sum(s["seconds"] for s in m["seeds"])
+        m["updates_to_optimum"] = [s["updates_to_optimum"] for s in m["seeds"]]
+        m["num_refreshes"] = [s["num_refreshes"] for s in m["seeds"]]
+        m["largest_return_drop"] = [s["largest_return_drop"] for s in m["seeds"]]
     result["dataset_actions"] = actions[:1000].tolist()
     return result
 
@@ -293,6 +323,9 @@ def summary(results: dict) -> str:
         for method, m in res["methods"].items():
             rets = ", ".join(f"{r:.3f}" for r in m["final_return"])
             line = f"  {method:<19} final R per seed: {rets}"
+            if method.startswith("coda"):
+                line += (f"; updates to the optimum {m['updates_to_optimum']}, refreshes {m['num_refreshes']}, "
+                         f"largest return drop {', '.join(f'{v:.4f}' for v in m['largest_return_drop'])}")
             s0 = m["seeds"][0]
             if "distance_to_fixed_point" in s0:
                 pts = "; ".join(f"reached ({s['reached_theta'][0]:+.3f}, {s['reached_theta'][1]:+.3f}) vs "

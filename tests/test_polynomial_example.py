@@ -43,9 +43,16 @@ def test_cli_rejects_unknown_flags_and_methods():
         ex.Config(methods=("coda",))
 
 
+def test_cli_takes_the_refresh_settings():
+    ex = load_example()
+    assert ex.parse_args([]).coda_refresh_every == 3 and ex.parse_args([]).stale_nats is None
+    assert ex.parse_args(["--stale-nats", "0.0005"]).stale_nats == 0.0005
+    assert ex.parse_args(["--stale-nats", "none"]).stale_nats is None
+
+
 @pytest.fixture(scope="module")
 def figure_run(tmp_path_factory):
-    """The figure run at 2 seeds (the README's full run uses 3)."""
+    """The figure run at 2 seeds (the README's full run uses 3): about 2/3 of its cost."""
     ex = load_example()
     out = tmp_path_factory.mktemp("poly")
     ex.main(ex.Config(seeds=2, out=str(out)))
@@ -58,6 +65,18 @@ def test_coda_reaches_the_optimum_in_every_seed(figure_run):
     for method in ("coda_cfg", "coda_guidance"):
         assert min(mult["methods"][method]["final_return"]) >= 0.95
         assert min(twin["methods"][method]["final_return"]) >= 0.55
+
+
+def test_guided_twin_peaks_path_is_smooth_and_fast(figure_run):
+    # the default refresh period K = 3 is in the stable regime (K lr < ln(7/3)/2): no return drop
+    # after a refresh (K = 10 dropped to about -1 after every refresh) and the optimum within 50 updates
+    res, _ = figure_run
+    twin = res["games"]["twin_peaks"]["methods"]["coda_guidance"]
+    assert all(n is not None and n <= 50 for n in twin["updates_to_optimum"]), twin["updates_to_optimum"]
+    assert max(twin["largest_return_drop"]) < 0.02, twin["largest_return_drop"]
+    assert all(n == 34 for n in twin["num_refreshes"])  # 100 updates, a refresh every 3
+    mult = res["games"]["multiplication"]["methods"]["coda_guidance"]
+    assert all(r == 1.0 for r in mult["final_return"])
 
 
 def test_baselines_stop_where_brud_theory_says(figure_run):

@@ -20,7 +20,8 @@ def config_from_args(
     """Parse ``argv`` into an instance of the dataclass ``cls``.
 
     Each field becomes ``--field-name``: ``bool`` fields are switches, ``tuple[X, ...]`` fields
-    take one or more values of type X, ``int``/``float``/``str`` fields one value. An unknown
+    take one or more values of type X, ``int``/``float``/``str`` fields one value, and
+    ``X | None`` fields one value or ``none``. An unknown
     flag, or a ``ValueError`` from ``check(kwargs)`` or from ``cls(**kwargs)``, is reported by
     argparse (usage message, exit status 2).
 
@@ -43,6 +44,9 @@ def config_from_args(
             tuples.append(f.name)
         elif typ in _SCALARS:
             p.add_argument(name, type=_SCALARS[typ], default=f.default)
+        elif typ.endswith("|None") and typ[: -len("|None")] in _SCALARS:
+            p.add_argument(name, type=_optional(_SCALARS[typ[: -len("|None")]]), default=f.default,
+                           help="a value, or 'none'")
         else:
             raise TypeError(f"config_from_args: field {f.name!r} has unsupported type {typ!r}")
     kw = vars(p.parse_args(argv))
@@ -54,3 +58,13 @@ def config_from_args(
         return cls(**kw)
     except ValueError as err:
         p.error(str(err))
+
+
+def _optional(convert: Callable[[str], object]) -> Callable[[str], object]:
+    """An argparse type for ``X | None`` fields: ``none`` (any case) is ``None``."""
+
+    def parse(text: str):
+        return None if text.lower() == "none" else convert(text)
+
+    parse.__name__ = getattr(convert, "__name__", "value")
+    return parse

@@ -1,5 +1,11 @@
 """Small reusable training loops."""
 
-from torchrl_coda.train.polynomial import BiasTrainConfig, BiasTrainResult, train_bias_actor
+from torchrl_coda.train.polynomial import (
+    BiasTrainConfig,
+    BiasTrainResult,
+    largest_return_drop,
+    train_bias_actor,
+    updates_to_optimum,
+)
 
-__all__ = ["BiasTrainConfig", "BiasTrainResult", "train_bias_actor"]
+__all__ = ["BiasTrainConfig", "BiasTrainResult", "largest_return_drop", "train_bias_actor", "updates_to_optimum"]

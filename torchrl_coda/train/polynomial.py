@@ -99,3 +99,27 @@ def train_bias_actor(
         if callback is not None:
             callback(step, actor)
     return BiasTrainResult(torch.stack(thetas), torch.tensor(returns), torch.stack(losses))
+
+
+def updates_to_optimum(returns, optimal_return: float, tol: float = 1e-3) -> int | None:
+    """The first update after which ``|R(θ) - R*| <= tol`` (``None``: never).
+
+    Args:
+        returns: ``[steps + 1]`` returns before the first and after every update
+            (:attr:`BiasTrainResult.returns`); index ``t`` is "after ``t`` updates".
+        optimal_return: ``R*``.
+        tol: tolerance (default 1e-3).
+    """
+    r = torch.as_tensor(returns, dtype=torch.float64)
+    hit = ((r - optimal_return).abs() <= tol).nonzero()
+    return int(hit[0]) if hit.numel() else None
+
+
+def largest_return_drop(returns) -> float:
+    """``max_t (max_{s <= t} R_s - R_t)``: how far the return ever fell below its best so far.
+
+    A smooth path to the optimum gives about 0 (SGD noise); a pool that goes stale shows as
+    drops after refreshes.
+    """
+    r = torch.as_tensor(returns, dtype=torch.float64)
+    return float((torch.cummax(r, 0).values - r).max()) if r.numel() else 0.0
