@@ -171,18 +171,25 @@ def test_source_argument_shares_the_routine():
 # ---------------------------------------------------------------- replay buffers
 
 
-def test_replay_buffer_mode_extends_with_valid_transitions_and_yields_none():
+@pytest.mark.parametrize("accumulate", [False, True])
+def test_replay_buffer_mode_extends_with_valid_transitions_and_yields_none(accumulate):
     model, _ = window_model(H)
     rb = ReplayBuffer(storage=LazyTensorStorage(1000))
-    c = collector(total_frames=30, replay_buffer=rb)
-    out = list(c)
-    assert out == [None] * 3
-    assert len(rb) == c.num_transitions >= 3 * 3 * (H - 1)
+    c = collector(total_frames=30, replay_buffer=rb, accumulate=accumulate)
+    sizes = []
+    for out in c:
+        assert out is None
+        sizes.append(len(rb))
+    assert len(sizes) == 3
+    if accumulate:  # every batch kept: data from all past policies
+        assert len(rb) == c.num_transitions and sizes == sorted(sizes) and sizes[0] < sizes[-1]
+    else:  # Algorithm 2: each batch replaces the synthetic set
+        assert len(rb) == sizes[-1] < c.num_transitions
     stored = rb[: len(rb)]
     assert stored.batch_dims == 1 and "mask" not in stored.keys()
     assert bool(stored["synthetic"].all())
     # windows come back from the buffer by their ids
-    assert stored["collector", "traj_ids"].unique().numel() == 9
+    assert stored["collector", "traj_ids"].unique().numel() == (9 if accumulate else 3)
 
 
 def test_windows_recoverable_with_slice_sampler():
@@ -210,7 +217,7 @@ def test_offline_to_online_mixing(offline_kind):
     assert set(c.like.keys(True, True)) == set(offline.sample(1).keys(True, True))
     list(c)
     assert len(rb.offline_buffer) == real.shape[0]  # the offline data are never modified
-    assert len(rb.online_buffer) == c.num_transitions > 0
+    assert 0 < len(rb.online_buffer) < c.num_transitions  # the last batch only (Algorithm 2)
     batch = rb.sample()
     assert batch.shape == (40,)
     assert int(batch["synthetic"].sum()) == 40 - round(0.25 * 40)

@@ -211,7 +211,8 @@ def test_collector_with_a_buffer_writes_only_new_batches_and_default_generates_e
     c = CODACollector(model, actor, frames_per_batch=32, total_frames=32 * 4, guidance_scale=1.0, seed=0,
                       replay_buffer=rb, refresh_every=3)
     out = list(c)
-    assert out == [None] * 4 and c.num_refreshes == 2 and len(rb) == 64 and c.num_transitions == 64
+    # each new batch replaces the synthetic set (Algorithm 2)
+    assert out == [None] * 4 and c.num_refreshes == 2 and len(rb) == 32 and c.num_transitions == 64
     assert c.last_refresh["cause"] == "period" and c.last_refresh["step"] == 3
     d = CODACollector(model, actor, frames_per_batch=32, total_frames=32 * 3, guidance_scale=1.0, seed=0)
     assert len(list(d)) == 3 and d.num_refreshes == 3 and d.last_refresh["cause"] == "period"

@@ -180,8 +180,12 @@ def test_transform_batch_keys_and_layout_mismatch():
     data, rb = _pair_buffer()
     model = TrajectoryDiffusion.from_data(data.exclude("extra"), tiny(horizon=1))
     rb.append_transform(CODATransform(model, ratio=0.5, num_trajectories=8))
-    batch = rb.sample()  # keys the pool does not have ("extra", ("next", "done") ...) are fine
-    assert int(batch["synthetic"].sum()) == 8 and bool((batch["extra"][batch["synthetic"][:, 0]] == 0).all())
+    with pytest.raises(ValueError, match=r"key\(s\) \['extra'\] that the diffusion model does not generate.*fill="):
+        rb.sample()  # a key the model does not generate needs an explicit fill
+    _, rb = _pair_buffer()
+    rb.append_transform(CODATransform(model, ratio=0.5, num_trajectories=8, fill={"extra": 2.0}))
+    batch = rb.sample()
+    assert int(batch["synthetic"].sum()) == 8 and bool((batch["extra"][batch["synthetic"][:, 0]] == 2).all())
 
     wide, _ = _pair_buffer(action_dim=2)
     other = TrajectoryDiffusion.from_data(wide.exclude("extra"), tiny(horizon=1))  # A = 2, buffer A = 1

@@ -16,9 +16,20 @@ in TorchRL's transition layout (DESIGN §3), with ``"synthetic"`` True, ``"mask"
 (False at the last step, whose successor is unknown) and ``("collector", "traj_ids")``
 ``[n, H]`` (one id per window, unique over the collector's life).
 
+Synthetic terminals: a window that terminates before its last step goes on with no reset; the
+steps after the terminal are cut: ``("collector", "mask")`` ``[n, H, 1]`` (TorchRL's validity
+mask, honoured by stock losses and ``MADDPGBCLoss``) is False there and at the last step
+(``"mask"``), and ``"is_init"`` is True on the first step after the terminal.
+
 With ``replay_buffer``: each batch's *valid flat transitions* (``valid_transitions``: the
-steps whose successor is known, or that terminate; ``"mask"`` dropped) are written with
-``replay_buffer.extend`` and the iterator yields ``None``, like the stock ``Collector``.
+steps whose successor is known, or that terminate, and that do not follow a terminal;
+``"mask"`` dropped) are written with ``replay_buffer.extend`` and the iterator yields ``None``,
+like the stock ``Collector``. Each new batch *replaces* the synthetic set (paper Algorithm 2:
+``D_syn`` is regenerated for the current policy, not accumulated): the online part of an
+``OfflineToOnlineReplayBuffer`` is emptied before the write; any other buffer must hold only
+the collector's data (it is emptied before each write; a buffer that already holds rows at the
+first write is refused). ``accumulate=True`` keeps every batch instead (the buffer then mixes
+data from all past policies).
 Windows stay recoverable from the buffer with ``SliceSampler(traj_key=("collector",
 "traj_ids"))``. With a :class:`torchrl.data.OfflineToOnlineReplayBuffer` the synthetic
 transitions go to its online part and are mixed with the offline data at its
@@ -34,7 +45,10 @@ old or when its mean log-likelihood per action entry under the current policy (a
 ``stale_probe`` windows, the guidance's log-density) has fallen by more than ``stale_nats``
 since it was generated, checked every ``stale_check_every`` iterations (one actor forward on
 the probe each). ``collector.last_refresh`` records each generation and its cause
-(``"first"``, ``"period"``, ``"stale"``), ``collector.num_refreshes`` counts them.
+(``"first"``, ``"period"``, ``"stale"``, ``"restored"``), ``collector.num_refreshes`` counts them; each is logged (a line on
+the ``"torchrl_coda"`` logger, and the scalars of :mod:`torchrl_coda.replay.progress` on a TorchRL
+``logger=``; the synthetic fraction is 1 without a buffer, ``1 - offline_fraction`` with an
+``OfflineToOnlineReplayBuffer`` and the synthetic share of the buffer otherwise).
 
 Frames: the counter advances by ``frames_per_batch`` per batch (so ``len(collector) ==
 ceil(total_frames / frames_per_batch)``, as for the stock collector); a batch holds
@@ -57,12 +71,15 @@ from torchrl.collectors import BaseCollector
 
 from torchrl_coda.diffusion.guidance import PolicyGuidance
 from torchrl_coda.diffusion.model import TrajectoryDiffusion
+from torchrl_coda.replay.progress import LOGGER, report_refresh, report_start
 from torchrl_coda.replay.synthetic import (
     AdaptiveScale,
     RefreshSchedule,
     SyntheticConfig,
     SyntheticSource,
     conform_to,
+    cut_after_terminal,
+    policy_fingerprint,
     resolve_guidance_scale,
     valid_transitions,
 )
@@ -90,6 +107,8 @@ class CODACollectorConfig:
             (``None``: off).
         stale_check_every: iterations between staleness checks (one actor forward each).
         stale_probe: windows of the batch in the staleness probe.
+        accumulate: with a replay buffer, keep every batch written (``False``, the default:
+            each new batch replaces the synthetic set, paper Algorithm 2).
     """
 
     frames_per_batch: int
@@ -101,6 +120,7 @@ class CODACollectorConfig:
     stale_nats: float | None = None
     stale_check_every: int = 1
     stale_probe: int = 64
+    accumulate: bool = False
 
     def __post_init__(self):
         if self.frames_per_batch < 1:
@@ -148,6 +168,13 @@ class CODACollector(BaseCollector):
             guidance). See the module docstring.
         stale_check_every: iterations between staleness checks (one actor forward on the probe).
         stale_probe: windows of the batch in the staleness probe.
+        accumulate: with ``replay_buffer``, keep all batches (default ``False``: each new batch
+            replaces the previous synthetic set; see the module docstring).
+        fill: ``{key: value}`` for keys of ``like`` the model does not generate (:func:`conform_to`).
+        logger: a TorchRL ``Logger`` receiving the scalars of every generation
+            (:mod:`torchrl_coda.replay.progress`).
+        snapshot_policy: guide each round with a frozen copy of the policy
+            (:class:`~torchrl_coda.replay.synthetic.SyntheticConfig`).
 
     Attributes:
         num_refreshes: batches generated so far.
@@ -178,10 +205,14 @@ class CODACollector(BaseCollector):
         stale_nats: float | None = None,
         stale_check_every: int = 1,
         stale_probe: int = 64,
+        accumulate: bool = False,
+        fill: Mapping | None = None,
+        logger=None,
+        snapshot_policy: bool = True,
     ):
         super().__init__()
         self.config = CODACollectorConfig(frames_per_batch, total_frames, guidance_scale, schedule, cfg_scale,
-                                          refresh_every, stale_nats, stale_check_every, stale_probe)
+                                          refresh_every, stale_nats, stale_check_every, stale_probe, accumulate)
         if source is None:
             if model is None:
                 raise ValueError("CODACollector needs a model (or a SyntheticSource via source=)")
@@ -190,7 +221,8 @@ class CODACollector(BaseCollector):
                 raise ValueError("guidance_scale='auto' needs a policy to guide toward (policy=)")
             guidance = PolicyGuidance(policy, scale, schedule=schedule) if policy is not None else None
             source = SyntheticSource(model, guidance=guidance, condition=condition,
-                                     config=SyntheticConfig(cfg_scale=cfg_scale), adaptive=adaptive)
+                                     config=SyntheticConfig(cfg_scale=cfg_scale, snapshot_policy=snapshot_policy),
+                                     adaptive=adaptive)
         elif policy is not None and source.policy is not policy:
             raise ValueError("policy= differs from the policy of source=; give one of them")
         if generator is None:
@@ -216,6 +248,11 @@ class CODACollector(BaseCollector):
         self.like = like
         self.device = torch.device(device) if device is not None else None
         self.postproc = postproc
+        self.accumulate = bool(accumulate)
+        self.fill = dict(fill or {})
+        self.logger = logger
+        self._written = 0  # rows of the current synthetic set in replay_buffer
+        self._restored_fingerprint: str | None = None
         self._frames = 0
         self._iter = -1
         self._traj_count = 0
@@ -296,10 +333,11 @@ class CODACollector(BaseCollector):
     # ------------------------------------------------------------------ iteration
     def _next_windows(self) -> tuple[TensorDictBase, bool]:
         """This iteration's windows and whether they were generated now (else reused)."""
-        cause = self.schedule.due(self._iter, self._windows)
+        cause = self._restored_cause() or self.schedule.due(self._iter, self._windows)
         if cause is None:
             return self._windows.clone(), False
         previous = self._windows
+        report_start(type(self).__name__, self.windows_per_batch, cause)
         t0 = time.perf_counter()
         windows = self._batch()
         seconds = time.perf_counter() - t0
@@ -308,11 +346,49 @@ class CODACollector(BaseCollector):
         self.schedule.refreshed(self._iter, cause, windows, seconds, self.num_refreshes, previous)
         return (windows.clone() if self._reuses else windows), True
 
+    def _restored_cause(self) -> str | None:
+        saved, self._restored_fingerprint = self._restored_fingerprint, None
+        if saved is None or self._windows is None:
+            return None
+        now = policy_fingerprint(self.policy)
+        if now is None or now == saved:
+            return None
+        LOGGER.warning("CODACollector: the batch restored by load_state_dict was saved under other policy "
+                       "weights (fingerprint %s, now %s): generating a new one", saved[:8], now[:8])
+        return "restored"
+
+    def _synthetic_fraction(self) -> float:
+        rb = self.replay_buffer
+        if rb is None:
+            return 1.0
+        if hasattr(rb, "offline_fraction") and hasattr(rb, "online_buffer"):
+            return 1.0 - float(rb.offline_fraction) if len(rb.online_buffer) else 0.0
+        return self._written / max(len(rb), 1)
+
+    def _write(self, out: TensorDictBase) -> None:
+        """Write a new batch to the buffer: replace the synthetic set (default) or add to it."""
+        rb = self.replay_buffer
+        if not self.accumulate:
+            target = rb.online_buffer if hasattr(rb, "online_buffer") and hasattr(rb, "offline_buffer") else rb
+            held = len(target)
+            if held and self._written == 0:
+                raise ValueError(
+                    f"CODACollector: the replay buffer already holds {held} rows it did not write; each batch "
+                    "replaces the synthetic set (paper Algorithm 2) by emptying the buffer, which would delete "
+                    "them. Give an OfflineToOnlineReplayBuffer (its offline part is kept), a buffer for the "
+                    "synthetic data only, or accumulate=True to keep all batches")
+            if held:
+                target.empty()
+            self._written = 0
+        rb.extend(out)
+        self._written += out.shape[0]
+
     def _batch(self) -> TensorDictBase:
         windows = self.source.generate_windows(self.windows_per_batch)
         n, h = windows.shape
         ids = torch.arange(self._traj_count, self._traj_count + n, device=windows.device)
         windows.set(TRAJ_IDS, ids[:, None].expand(n, h).clone())
+        cut_after_terminal(windows)
         self._traj_count += n
         return windows
 
@@ -332,7 +408,7 @@ class CODACollector(BaseCollector):
                 self.num_transitions += valid.numel()
             out = valid if self.replay_buffer is not None else windows
             if self.like is not None:
-                out = conform_to(out, self.like)
+                out = conform_to(out, self.like, fill=self.fill)
             if self.device is not None:
                 out = out.to(self.device)
             if self.postproc is not None:
@@ -340,7 +416,11 @@ class CODACollector(BaseCollector):
             if self.post_collect_hook is not None:
                 self.post_collect_hook(out)
             if self.replay_buffer is not None:
-                self.replay_buffer.extend(out)
+                self._write(out)
+            if new:
+                report_refresh(type(self).__name__, self.last_refresh, self.source.last_round, logger=self.logger,
+                               synthetic_fraction=self._synthetic_fraction())
+            if self.replay_buffer is not None:
                 yield None
             else:
                 yield out
@@ -373,6 +453,8 @@ class CODACollector(BaseCollector):
             num_refreshes=self.num_refreshes,
             schedule=self.schedule.state_dict(),
             windows=self._windows if self._reuses else None,
+            written=self._written,
+            policy_fingerprint=policy_fingerprint(self.policy) if self._reuses else None,
         )
 
     def load_state_dict(self, state_dict: Mapping, **kwargs) -> None:
@@ -385,6 +467,9 @@ class CODACollector(BaseCollector):
             self.generator.set_state(state_dict["generator"])
         self.num_refreshes = int(state_dict.get("num_refreshes", 0))
         self._windows = state_dict.get("windows")
+        self._written = int(state_dict.get("written", 0))
+        saved = state_dict.get("policy_fingerprint")  # as CODATransform.set_extra_state
+        self._restored_fingerprint = None if saved is None or saved == policy_fingerprint(self.policy) else saved
         if "schedule" in state_dict:
             self.schedule.load_state_dict(state_dict["schedule"])
         if self._windows is None:  # nothing to reuse: the next iteration generates

@@ -32,6 +32,10 @@ critics see only steps ``1..T-1``, the online critics on data only steps ``0..T-
 windows of two steps ``(o_t, o_{t+1})`` from the ``("next", ...)`` keys, with the actor term on step 0;
 rows with ``"next_missing"`` (an episode end whose successor the vault does not store) are left out.
 
+**Masked steps.** A window batch with TorchRL's validity mask ``("collector", "mask")`` (False on
+padding, and on the synthetic steps after a terminal that ``CODATransform`` cuts) leaves the masked
+steps out of both terms: no Bellman target for them (nor bootstrapping into them), no actor term.
+
 Target networks: ``convert_to_functional(..., create_target_params=True)``; update them with
 ``torchrl.objectives.SoftUpdate(loss, tau=0.005)`` (:func:`make_target_updater`).
 """
@@ -49,6 +53,8 @@ from torchrl.objectives import LossModule, SoftUpdate
 
 from torchrl_coda.data.keys import GROUP, STATE
 from torchrl_coda.data.vault import NEXT_MISSING
+
+LOSS_MASK = ("collector", "mask")
 from torchrl_coda.objectives.maddpg import UPDATES, brud_splice
 
 __all__ = ["MADDPGBCConfig", "MADDPGBCLoss", "BCLoss", "make_target_updater"]
@@ -92,6 +98,7 @@ class _Window:
     terminated: torch.Tensor  # [B, T-1] bool
     valid: torch.Tensor  # [B, T-1] bool: step t has a Bellman target
     reset: torch.Tensor  # [B, T] bool: hidden state zeroed before step t
+    step_mask: torch.Tensor | None = None  # [B, T] bool: steps in the actor term (None: all)
 
 
 def _as_window(td: TensorDictBase, keys) -> _Window:
@@ -112,8 +119,15 @@ def _as_window(td: TensorDictBase, keys) -> _Window:
         if is_init is not None:
             reset = reset | is_init.reshape(reset.shape).bool()
         valid = ~(done & ~term)[:, :-1]  # a truncated step's successor is another episode
+        step_mask = None
+        loss_mask = td.get(LOSS_MASK, None)  # TorchRL's validity mask (e.g. steps cut after a synthetic terminal)
+        if loss_mask is not None:
+            m = loss_mask.reshape(done.shape).bool()
+            if not bool(m.all()):
+                valid = valid & m[:, :-1] & (m[:, 1:] | term[:, :-1])
+                step_mask = m
         return _Window(get(keys.state), get(keys.observation), get(keys.action), team(get(keys.reward))[:, :-1],
-                       term[:, :-1], valid, reset)
+                       term[:, :-1], valid, reset, step_mask)
     if td.batch_dims == 1:
         nxt = lambda k: ("next", *((k,) if isinstance(k, str) else k))
         state = torch.stack([get(keys.state), get(nxt(keys.state))], 1)
@@ -254,9 +268,18 @@ class MADDPGBCLoss(LossModule):
         # λ = α / mean|Q|, detached; under BRUD one λ_i per agent copy, so that agent i's loss depends on
         # no teammate's policy (OG-MARL's single λ over all copies would couple them through its scale)
         q_flat = q_pi.flatten(1) if cfg.update == "brud" else q_pi.reshape(1, -1)
-        lmbd = cfg.alpha / q_flat.abs().mean(1).detach().clamp_min(1e-8)  # [N] or [1]
-        bc = (mu - data_action).pow(2).mean()
-        loss_actor = -(lmbd * q_flat.mean(1)).mean() + bc + cfg.action_l2 * mu.pow(2).mean()
+        if w.step_mask is None:
+            lmbd = cfg.alpha / q_flat.abs().mean(1).detach().clamp_min(1e-8)  # [N] or [1]
+            bc = (mu - data_action).pow(2).mean()
+            loss_actor = -(lmbd * q_flat.mean(1)).mean() + bc + cfg.action_l2 * mu.pow(2).mean()
+        else:  # masked means over the kept steps
+            m = w.step_mask[:, :steps].to(mu.dtype)  # [B, T']
+            mq, n_m = m.reshape(1, -1), m.sum().clamp_min(1.0)
+            per_step = lambda x: x.flatten(2).mean(-1)  # [B, T', N, A] -> [B, T']
+            lmbd = cfg.alpha / ((q_flat.abs() * mq).sum(1) / n_m).detach().clamp_min(1e-8)
+            bc = (per_step((mu - data_action).pow(2)) * m).sum() / n_m
+            loss_actor = (-(lmbd * (q_flat * mq).sum(1) / n_m).mean() + bc
+                          + cfg.action_l2 * (per_step(mu.pow(2)) * m).sum() / n_m)
         q1 = q_data[0].detach()
         return TensorDict(
             {

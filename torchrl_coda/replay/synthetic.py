@@ -48,10 +48,12 @@ the actor on the probe (no sampling); each refresh and its cause (``"first"``, `
 
 from __future__ import annotations
 
+import copy
+import hashlib
 import math
 import time
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Mapping
 
 import torch
 from tensordict import TensorDictBase
@@ -72,26 +74,93 @@ class SyntheticConfig:
         num_trajectories: trajectories per refresh (paper: 1000 generated samples).
         cfg_scale: CFG weight ``w`` when a condition is used (paper: 1.0).
         use_ema: sample with the EMA weights.
+        snapshot_policy: guide each round with a frozen copy of the policy taken when the round
+            starts (``copy.deepcopy``), never with the live actor: generation then runs no
+            autograd through the parameters the learner is updating, which makes a buffer with
+            ``prefetch`` (generation in a background thread) safe. ``False``: guide with the live
+            actor (saves one copy of the actor per round; then do not use ``prefetch``).
     """
 
     num_trajectories: int = 1000
     cfg_scale: float = 1.0
     use_ema: bool = True
+    snapshot_policy: bool = True
 
     def __post_init__(self):
         if self.num_trajectories < 1:
             raise ValueError(f"SyntheticConfig.num_trajectories must be >= 1, got {self.num_trajectories}")
 
 
+LOSS_MASK = ("collector", "mask")  # TorchRL's validity mask, read by stock losses (loss_mask_key="auto")
+IS_INIT = "is_init"
+
+
+def after_terminal(windows: TensorDictBase) -> torch.Tensor:
+    """``[n, L]`` bool: the steps of synthetic windows that come *after* a terminal step.
+
+    A generated window is one trajectory of the model; where it terminates at step ``t < L - 1``,
+    steps ``t + 1, ...`` continue with no reset (the model never saw a step after a terminal in
+    its training windows), so they are not transitions of any episode.
+    """
+    n, length = windows.shape[:2]
+    term = windows.get(("next", "terminated")).reshape(n, length, -1).any(-1)
+    return (term.long().cumsum(1) - term.long()) > 0
+
+
+def cut_after_terminal(windows: TensorDictBase) -> TensorDictBase:
+    """Mark the steps after a synthetic terminal in ``[n, L]`` windows (in place; returns them).
+
+    Sets ``("collector", "mask")`` ``[n, L, 1]`` False on them (TorchRL's validity mask: stock
+    losses such as ``TD3BCLoss`` and ``IQLLoss`` leave such positions out of their reduction, as
+    does :class:`~torchrl_coda.objectives.MADDPGBCLoss`) and ``"is_init"`` True on the first of
+    them (a recurrent actor restarts its hidden state there). Steps up to the terminal keep mask
+    True (with ``"mask"`` present, its value: the last step has no known successor).
+    """
+    after = after_terminal(windows)
+    first = after.clone()
+    first[:, 1:] &= ~after[:, :-1]
+    keep = ~after
+    if MASK in windows.keys():
+        keep = keep & windows.get(MASK).reshape(after.shape).bool()
+    windows.set(LOSS_MASK, keep.unsqueeze(-1))
+    windows.set(IS_INIT, first.unsqueeze(-1))
+    return windows
+
+
 def valid_transitions(windows: TensorDictBase) -> TensorDictBase:
     """Flatten ``[n, H]`` windows to the ``[M]`` transitions whose next step is known.
 
     A step is kept where ``"mask"`` is True (its successor is in the window) or where it
-    terminates (its successor is irrelevant); the ``"mask"`` key is dropped.
+    terminates (its successor is irrelevant), and dropped where it comes after a terminal of
+    its window (:func:`after_terminal`); the ``"mask"`` key and the window bookkeeping of
+    :func:`cut_after_terminal` are dropped.
     """
+    after = after_terminal(windows).reshape(-1)
     flat = windows.reshape(-1)
-    keep = flat.get(MASK).reshape(-1) | flat.get(("next", "terminated")).reshape(-1)
-    return flat[keep].exclude(MASK)
+    keep = (flat.get(MASK).reshape(-1) | flat.get(("next", "terminated")).reshape(-1).bool()) & ~after
+    drop = [k for k in (MASK, IS_INIT, LOSS_MASK) if k in flat.keys(True)]
+    out = flat[keep].exclude(*drop)
+    if "collector" in out.keys() and not list(out.get("collector").keys()):
+        out = out.exclude("collector")
+    return out
+
+
+def policy_fingerprint(policy) -> str | None:
+    """A short hash of a policy's parameters and buffers (``None`` for a non-module policy).
+
+    Equal for bit-identical weights (e.g. after ``load_state_dict`` of a checkpoint), different
+    after any update. Costs one pass over the weights (a device-to-host copy on GPU).
+    """
+    if not isinstance(policy, torch.nn.Module):
+        return None
+    h = hashlib.blake2b(digest_size=16)
+    for name, t in policy.state_dict(keep_vars=False).items():
+        if not isinstance(t, torch.Tensor):
+            continue
+        t = t.detach()
+        h.update(f"{name}:{t.dtype}:{tuple(t.shape)};".encode())
+        h.update(t.cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()
 
 
 class ObservationStateConsistency:
@@ -328,10 +397,10 @@ class SyntheticSource:
         cond = None
         if self.condition is not None:
             cond = torch.as_tensor(self.condition(), dtype=torch.float32).detach()
-        guidance, record = self.guidance, {}
+        guidance, record = self._round_guidance(), {}
         if self.adaptive is not None:
-            record = self.probe_scales()
-            guidance = self.guidance.with_scale(record["guidance_scale"])
+            record = self.probe_scales(guidance)
+            guidance = guidance.with_scale(record["guidance_scale"])
         t0 = time.perf_counter()
         windows = self.model.sample(
             n,
@@ -353,6 +422,24 @@ class SyntheticSource:
         }
         return windows
 
+    def _round_guidance(self) -> PolicyGuidance | None:
+        """This round's guidance: over a frozen copy of the policy (``snapshot_policy``) or the live one."""
+        if self.guidance is None or not self.config.snapshot_policy:
+            return self.guidance
+        try:
+            frozen = copy.deepcopy(self.guidance.policy)
+        except Exception as err:  # noqa: BLE001 - any object may refuse deepcopy
+            raise RuntimeError(
+                f"could not snapshot the policy ({type(self.guidance.policy).__name__}) for a generation "
+                "round with copy.deepcopy; set SyntheticConfig(snapshot_policy=False) to guide with the live "
+                "actor (then do not sample the buffer with prefetch)"
+            ) from err
+        for p in frozen.parameters():
+            p.requires_grad_(False)
+        out = copy.copy(self.guidance)
+        out.policy = frozen
+        return out
+
     def _realism_check(self) -> tuple[Realism | None, str]:
         if self._realism_kind is None:
             spec = self.adaptive.realism
@@ -366,11 +453,15 @@ class SyntheticSource:
         return self._realism, self._realism_kind
 
     @torch.no_grad()
-    def probe_scales(self) -> dict:
+    def probe_scales(self, guidance: PolicyGuidance | None = None) -> dict:
         """Probe the adaptive grid for the current policy and choose lambda (no pool change).
 
         Draws one seed from :attr:`generator`; every lambda's probe uses that seed (common
         random numbers, so the grid's differences come from lambda, not from the noise).
+
+        Args:
+            guidance: the guidance to probe with (default :attr:`guidance`; a round passes its
+                policy snapshot).
 
         Returns:
             The adaptive entries of :attr:`last_round`, with ``"guidance_scale"`` the choice.
@@ -378,6 +469,7 @@ class SyntheticSource:
         if self.adaptive is None or self.guidance is None:
             raise RuntimeError("probe_scales needs adaptive= and policy guidance")
         a, layout = self.adaptive, self.model.layout
+        base = self.guidance if guidance is None else guidance
         realism, kind = self._realism_check()
         t0 = time.perf_counter()
         gen_device = self.generator.device if self.generator is not None else torch.device("cpu")
@@ -386,10 +478,10 @@ class SyntheticSource:
         stopped = False
         for lam in a.grid:
             probe_gen = torch.Generator(device=gen_device).manual_seed(seed)
-            guidance = self.guidance.with_scale(lam) if lam > 0 else None
-            x = self.model.sample_channels(a.probe_trajectories, guidance=guidance, generator=probe_gen,
+            guided = base.with_scale(lam) if lam > 0 else None
+            x = self.model.sample_channels(a.probe_trajectories, guidance=guided, generator=probe_gen,
                                            use_ema=self.config.use_ema)
-            ll = self.guidance.trajectory_log_prob(self.guidance.policy_inputs(x, layout), layout)
+            ll = base.trajectory_log_prob(base.policy_inputs(x, layout), layout)
             grid.append(lam)
             lls.append(float(ll.mean()))
             if realism is not None:
@@ -418,7 +510,7 @@ class SyntheticSource:
         return valid_transitions(self.generate_windows(n))
 
 
-REFRESH_CAUSES = ("first", "period", "stale", "manual")
+REFRESH_CAUSES = ("first", "period", "stale", "manual", "restored")
 
 
 class RefreshSchedule:
@@ -431,6 +523,8 @@ class RefreshSchedule:
     * ``"first"``: when there is no pool yet;
     * ``"period"``: when ``t - r >= refresh_every`` (the pool's age; without staleness and manual
       refreshes this is every ``refresh_every`` steps from step 0, as before);
+    * ``"restored"``: (set by the owner) a pool restored from a checkpoint saved under other
+      policy weights than the current ones;
     * ``"stale"``: at a staleness check (``t - r`` a positive multiple of ``stale_check_every``),
       when the probe's log-likelihood per action entry under the current policy is more than
       ``stale_nats`` below its value right after generation. Each check costs one forward of the
@@ -592,38 +686,120 @@ class RefreshSchedule:
         self.last_check = state.get("last_check")
 
 
-def _is_index(key) -> bool:
-    return key == "index" or (isinstance(key, tuple) and key[-1] == "index")
+DONE_FLAGS = ("done", "terminated", "truncated")
 
 
-def conform_to(rows: TensorDictBase, like: TensorDictBase) -> TensorDictBase:
+def _key(key) -> tuple:
+    return (key,) if isinstance(key, str) else tuple(key)
+
+
+def _known_fill(key: tuple, rows: TensorDictBase, have: set, dst: torch.Tensor) -> bool:
+    """Fill ``dst`` (synthetic rows of a bookkeeping key the model does not generate); False if unknown."""
+    leaf = key[-1]
+    if leaf in ("index", "index_generation", "anchor_index") or key == ("episode",):
+        dst.fill_(-1)  # no storage slot / no episode of the dataset
+    elif leaf in ("priority_weight", "validity_mask"):
+        dst.fill_(1)
+    elif leaf == "td_error" or key in (("next_missing",), (IS_INIT,)):
+        dst.zero_()  # a synthetic step's successor is known; not an episode start
+    elif key[0] == "collector":
+        if leaf == "mask":
+            dst.fill_(True)
+        elif leaf == "slice_end":
+            dst.zero_()
+            if rows.batch_dims >= 2:
+                dst[:, -1] = True  # each synthetic window is one slice
+            else:
+                dst.fill_(True)
+        elif leaf == "traj_ids":
+            dst.fill_(-1)
+        else:
+            dst.zero_()
+    elif key[0] != "next" and leaf in DONE_FLAGS:
+        dst.zero_()  # done flags of the current step (root or per agent): no synthetic step is a reset
+    elif len(key) == 3 and key[0] == "next" and leaf in DONE_FLAGS and ("next", leaf) in have:
+        src = rows.get(("next", leaf))  # per-agent copy of the root flag
+        dst.copy_(src.unsqueeze(-2).to(dst.dtype).expand_as(dst))
+    elif len(key) == 2 and key[0] == "next" and leaf in DONE_FLAGS:
+        per_agent = [k for k in have if len(k) == 3 and k[0] == "next" and k[2] == leaf]
+        if per_agent:  # root flag from the per-agent copies
+            src = rows.get(per_agent[0])
+            dst.copy_(src.reshape(*src.shape[: rows.batch_dims], -1).any(-1, keepdim=True).to(dst.dtype)
+                      .expand_as(dst))
+        elif leaf == "done" and {("next", "terminated"), ("next", "truncated")} <= have:
+            dst.copy_((rows.get(("next", "terminated")) | rows.get(("next", "truncated"))).to(dst.dtype)
+                      .expand_as(dst))
+        else:
+            return False
+    else:
+        return False
+    return True
+
+
+def conform_to(rows: TensorDictBase, like: TensorDictBase, fill: Mapping | None = None) -> TensorDictBase:
     """Give synthetic ``rows`` exactly the keys, nesting and dtypes of a template batch.
 
-    Keys of ``like`` that ``rows`` has are copied (cast to the template's dtype and
-    broadcast to its per-row shape); keys the model does not generate are zero-filled,
-    except ``"index"`` keys, set to -1 (no storage slot); keys of ``rows`` absent from
-    ``like`` are dropped. Used where synthetic rows meet real ones in one batch
+    Keys of ``like`` that ``rows`` has are copied (cast to the template's dtype and broadcast
+    to its per-row shape); keys of ``rows`` absent from ``like`` are dropped. Keys the model
+    does not generate are filled as follows, and any other one is an error naming it (give its
+    value in ``fill``):
+
+    ========================================================  ==============================================
+    ``fill[key]`` (explicit)                                  that value, broadcast
+    ``"index"`` (any ``(..., "index")``), ``"index_generation"``,
+    ``"anchor_index"``, ``"episode"``                         -1: no storage slot, no dataset episode
+    ``"priority_weight"``, ``"validity_mask"``                1 (not importance-weighted; valid)
+    ``"td_error"``, ``"next_missing"``, ``"is_init"``         0 / False (the successor is known, no reset)
+    ``("collector", "mask")``                                 True (steps after a terminal: see
+                                                              :func:`cut_after_terminal`)
+    ``("collector", "slice_end")``                            True at a window's last step (one slice each)
+    ``("collector", "traj_ids")``                             -1; other ``("collector", ...)`` keys: 0
+    ``"done"`` / ``"terminated"`` / ``"truncated"`` of the
+    current step (root or ``(group, flag)``)                  False (no synthetic step is a reset)
+    ``("next", group, flag)`` for those flags                 the root ``("next", flag)``, per agent
+    ``("next", flag)``                                        any over the per-agent copies (``"done"``:
+                                                              ``terminated | truncated``)
+    ========================================================  ==============================================
+
+    ``("next", "state")`` and ``("next", group, "observation")`` are copied when the model
+    produces them (it does: the next step of the window); a template with them and a model
+    without them is an error. Used where synthetic rows meet real ones in one batch
     (``torch.cat`` needs equal keys).
 
     Args:
         rows: synthetic rows, batch ``[*R]`` (e.g. ``[M]`` transitions or ``[n, H]`` windows).
         like: a non-empty template batch ``[*B]`` (e.g. one offline sample).
+        fill: ``{key: value}`` for keys the model does not generate (e.g.
+            ``{("next", "reward"): 0.0}``), overriding the rules above.
 
     Returns:
         A new TensorDict of batch ``[*R]`` with ``like``'s structure.
+
+    Raises:
+        ValueError: a key of ``like`` that the model does not generate, with no rule and no fill.
     """
     if like.numel() == 0:
         raise ValueError("the template batch (like=) is empty")
+    fill = {_key(k): v for k, v in (fill or {}).items()}
     out = like.reshape(-1)[0].expand(*rows.batch_size).clone()
-    have = set(rows.keys(True, True))
+    have = {_key(k) for k in rows.keys(True, True)}
+    unknown = []
     for key in out.keys(True, True):
+        k = _key(key)
         dst = out.get(key)
-        if key in have:
+        if k in fill:
+            dst.copy_(torch.as_tensor(fill[k], device=dst.device).to(dst.dtype).expand_as(dst))
+        elif k in have:
             dst.copy_(rows.get(key).to(dst.dtype).expand_as(dst))
-        elif _is_index(key):
-            dst.fill_(-1)
-        else:
-            dst.zero_()
+        elif not _known_fill(k, rows, have, dst):
+            unknown.append(key)
+    if unknown:
+        raise ValueError(
+            f"the batch has key(s) {unknown} that the diffusion model does not generate (it generates "
+            f"{sorted(map(str, rows.keys(True, True)))}); synthetic rows cannot fill them: give their value "
+            f"explicitly, e.g. fill={{{unknown[0]!r}: 0.0}} (CODATransform(..., fill=...) / "
+            "CODACollector(..., fill=...)), or exclude them from the buffer's data"
+        )
     if rows.batch_dims and rows.names[-1] == "time":
         out.refine_names(*rows.names)
     return out

@@ -20,19 +20,53 @@ the last check in ``transform.last_check``.
 Batches of transitions ``[B]`` get synthetic transitions; batches of windows ``[B, L]`` (e.g.
 from ``SliceSampler``) get synthetic windows (``L <= H - 1``, H the model horizon, so every
 synthetic step has a known successor). Keys of the batch that the model does not generate are
-zero-filled on synthetic rows, and an ``"index"`` present in the batch is set to -1 there.
-Note that ``TensorDictReplayBuffer`` writes its ``"index"`` (and other sampling info) *after*
-the transforms have run (torchrl 0.15), so there synthetic rows carry the storage slot of the
-real row they replaced: filter ``~batch["synthetic"]`` before using ``"index"`` (e.g. for
-priority updates). The model and the policy are held as
-plain references, so ``append_transform`` neither puts the policy in eval mode nor saves either
-in the buffer's ``state_dict`` (which holds the pool and the counters instead).
+filled by the rules of :func:`~torchrl_coda.replay.synthetic.conform_to` (bookkeeping keys:
+``"index"`` -1, ``"episode"`` -1, ``"next_missing"`` False, per-agent / root done flags from
+each other, ``("collector", ...)`` keys, ...); any other key is an error naming it unless its
+value is given with ``fill={key: value}``. A ``VaultDataset`` batch needs no ``fill``.
+
+Synthetic terminals. A generated window that terminates at step ``t < L - 1`` goes on with no
+reset; those steps are *cut*: window batches get TorchRL's validity mask ``("collector",
+"mask")`` ``[B, L, 1]`` (True on every real step; False on the synthetic steps after a
+terminal), which stock losses (``TD3BCLoss``, ``IQLLoss``: ``loss_mask_key="auto"``) and
+``MADDPGBCLoss`` leave out of their reductions, and ``"is_init"`` True on the first step after
+the terminal where the batch has an ``"is_init"`` key (a recurrent actor restarts there).
+Batches of transitions simply never draw those steps.
+
+Priorities. ``TensorDictReplayBuffer`` writes its ``"index"`` (and other sampling info) *after*
+the transforms have run (torchrl 0.15), so synthetic rows would carry the storage slot of the
+real row they replaced and ``rb.update_tensordict_priority(batch)`` would give real rows
+synthetic TD errors. Add the transform with :meth:`CODATransform.attach` (``transform.attach(rb)``
+instead of ``rb.append_transform(transform)``): the buffer's ``sample`` then sets ``"index"`` to
+-1 on synthetic rows (TorchRL's "no slot", which ``PrioritizedSampler.update_priority`` skips),
+and its ``update_tensordict_priority`` / ``update_priority`` drop synthetic rows and negative
+indices before they reach the sampler. ``transform.last_synthetic`` is the ``[B]`` mask of the
+synthetic rows of the last batch.
+
+Prefetch. Each generation round guides a frozen copy of the policy taken when the round starts
+(``snapshot_policy=True``, the default), so a buffer with ``prefetch`` (``sample`` in a
+background thread) runs no autograd through the live actor while the learner updates it.
+
+Checkpoints. ``get_extra_state`` stores the pool with a fingerprint of the policy's weights at
+save time; after ``set_extra_state`` the next ``sample()`` compares it with the current weights:
+equal (a run resumed with the weights of its checkpoint) keeps the pool as it is; different
+regenerates it (cause ``"restored"``, with a warning on the ``"torchrl_coda"`` logger).
+
+Progress. Every refresh logs an INFO line on the ``"torchrl_coda"`` logger (one before a
+generation starts, one after) and, with ``logger=`` (a TorchRL ``Logger``), the scalars of
+:mod:`torchrl_coda.replay.progress` (refresh time and cause, pool log-likelihood, synthetic
+fraction, lambda).
+
+The model and the policy are held as plain references, so ``append_transform`` neither puts the
+policy in eval mode nor saves either in the buffer's ``state_dict`` (which holds the pool and
+the counters instead).
 """
 
 from __future__ import annotations
 
+import functools
 import time
-from typing import Callable
+from typing import Callable, Mapping
 
 import torch
 from tensordict import TensorDictBase
@@ -41,15 +75,96 @@ from torchrl.envs.transforms import Transform
 from torchrl_coda.data.keys import SYNTHETIC
 from torchrl_coda.diffusion.guidance import PolicyGuidance
 from torchrl_coda.diffusion.model import TrajectoryDiffusion
+from torchrl_coda.replay.progress import LOGGER, report_refresh, report_start
 from torchrl_coda.replay.synthetic import (
+    IS_INIT,
+    LOSS_MASK,
     AdaptiveScale,
     RefreshSchedule,
     SyntheticConfig,
     SyntheticSource,
     conform_to,
+    cut_after_terminal,
+    policy_fingerprint,
     resolve_guidance_scale,
     valid_transitions,
 )
+
+_GUARD = "_coda_priority_guard"
+
+
+def _synthetic_rows(data: TensorDictBase) -> torch.Tensor | None:
+    """``[B]`` bool: rows of a batch with a synthetic step (``None`` without the flag)."""
+    flag = data.get(SYNTHETIC, None) if data.batch_dims else None
+    if flag is None:
+        return None
+    return flag.reshape(data.shape[0], -1).any(-1)
+
+
+def guard_priorities(rb) -> None:
+    """Make a replay buffer's priority updates skip synthetic rows (idempotent).
+
+    Wraps, on this buffer instance only, ``sample`` (``"index"`` of synthetic rows set to -1
+    after the buffer writes it; a sampler's ``"is_init"`` set again after synthetic terminals),
+    ``update_tensordict_priority`` (synthetic rows dropped) and
+    ``update_priority`` (entries with a negative index dropped, for 1-D indices).
+    """
+    if getattr(rb, _GUARD, False):
+        return
+    sample, update_td, update = rb.sample, getattr(rb, "update_tensordict_priority", None), rb.update_priority
+
+    @functools.wraps(sample)
+    def guarded_sample(*args, **kwargs):
+        out = sample(*args, **kwargs)
+        data = out[0] if isinstance(out, tuple) else out
+        rows = _synthetic_rows(data) if isinstance(data, TensorDictBase) else None
+        if rows is None or not bool(rows.any()):
+            return out
+        keys = data.keys()
+        if "index" in keys:
+            index = data.get("index").clone()
+            index[rows.to(index.device)] = -1
+            data.set("index", index)
+        if IS_INIT in keys and data.batch_dims == 2 and LOSS_MASK in data.keys(True):
+            # a sampler's "is_init" (SliceSampler: each slice's first step) is written after the
+            # transforms: restart the hidden state after a synthetic terminal again
+            mask = data.get(LOSS_MASK).reshape(data.shape).bool()
+            first_cut = torch.zeros_like(mask)
+            first_cut[:, 1:] = mask[:, :-1] & ~mask[:, 1:]
+            first_cut &= rows.to(mask.device)[:, None]
+            if bool(first_cut.any()):
+                is_init = data.get(IS_INIT).clone()
+                is_init |= first_cut.reshape(is_init.shape).to(is_init.dtype)
+                data.set(IS_INIT, is_init)
+        return out
+
+    @functools.wraps(update)
+    def guarded_update(index, priority, *args, **kwargs):
+        if isinstance(index, torch.Tensor) and index.ndim == 1:
+            keep = index >= 0
+            if not bool(keep.all()):
+                priority = torch.as_tensor(priority)
+                if priority.ndim and priority.shape[0] == index.shape[0]:
+                    priority = priority[keep.to(priority.device)]
+                index = index[keep]
+                if index.numel() == 0:
+                    return None
+        return update(index, priority, *args, **kwargs)
+
+    rb.sample = guarded_sample
+    rb.update_priority = guarded_update
+    if update_td is not None:
+        @functools.wraps(update_td)
+        def guarded_update_td(data, *args, **kwargs):
+            rows = _synthetic_rows(data) if isinstance(data, TensorDictBase) else None
+            if rows is not None and bool(rows.any()):
+                if bool(rows.all()):
+                    return None
+                data = data[~rows.to(data.device) if data.device is not None else ~rows]
+            return update_td(data, *args, **kwargs)
+
+        rb.update_tensordict_priority = guarded_update_td
+    setattr(rb, _GUARD, True)
 
 
 def _check_common_shapes(batch: TensorDictBase, rows: TensorDictBase) -> None:
@@ -102,12 +217,19 @@ class CODATransform(Transform):
         stale_check_every: check staleness every this many ``sample()`` calls after a refresh;
             each check costs one forward of the actor on the probe (no sampling).
         stale_probe: windows of the pool in the probe (its first ones).
+        fill: ``{key: value}`` for batch keys the model does not generate and no rule of
+            :func:`~torchrl_coda.replay.synthetic.conform_to` covers (others are an error).
+        logger: a TorchRL ``Logger`` (e.g. ``CSVLogger``) receiving the scalars of every refresh
+            (:mod:`torchrl_coda.replay.progress`); ``None``: the ``"torchrl_coda"`` log lines only.
+        snapshot_policy: guide each round with a frozen copy of the policy (safe with
+            ``prefetch``; :class:`~torchrl_coda.replay.synthetic.SyntheticConfig`).
 
     Attributes:
         num_samples, num_refreshes: ``sample()`` calls and pool generations so far.
         last_refresh: the last refresh and its cause (see
             :class:`~torchrl_coda.replay.synthetic.RefreshSchedule`; ``None`` before the first).
         last_check: the last staleness check (``None`` before the first).
+        last_synthetic: ``[B]`` bool, the synthetic rows of the last batch (``None`` before).
     """
 
     def __init__(
@@ -127,6 +249,9 @@ class CODATransform(Transform):
         stale_nats: float | None = None,
         stale_check_every: int = 1,
         stale_probe: int = 64,
+        fill: Mapping | None = None,
+        logger=None,
+        snapshot_policy: bool = True,
     ):
         super().__init__(in_keys=[], out_keys=[SYNTHETIC])
         if not 0.0 <= float(ratio) <= 1.0:
@@ -144,7 +269,8 @@ class CODATransform(Transform):
                 model,
                 guidance=guidance,
                 condition=condition,
-                config=SyntheticConfig(num_trajectories=num_trajectories, cfg_scale=cfg_scale),
+                config=SyntheticConfig(num_trajectories=num_trajectories, cfg_scale=cfg_scale,
+                                       snapshot_policy=snapshot_policy),
                 generator=generator,
                 adaptive=adaptive,
             )
@@ -158,6 +284,22 @@ class CODATransform(Transform):
         self.num_refreshes = 0
         self._windows: TensorDictBase | None = None
         self._transitions: TensorDictBase | None = None
+        self.fill = dict(fill or {})
+        self.__dict__["logger"] = logger
+        self.last_synthetic: torch.Tensor | None = None
+        self._restored_fingerprint: str | None = None  # set by set_extra_state, checked on the next sample
+        self._reported = True
+
+    def attach(self, rb):
+        """Append this transform to ``rb`` and make its priority updates skip synthetic rows.
+
+        Use instead of ``rb.append_transform(transform)`` (see the module docstring,
+        "Priorities"). Returns ``rb``.
+        """
+        if not any(t is self for t in rb._transform):
+            rb.append_transform(self)
+        guard_priorities(rb)
+        return rb
 
     @property
     def policy(self):
@@ -194,12 +336,35 @@ class CODATransform(Transform):
         if cause is None:
             cause = "first" if self._windows is None else "manual"
         previous = self._windows
+        report_start(type(self).__name__, self.source.config.num_trajectories, cause)
         t0 = time.perf_counter()
         self._windows = self.source.generate_windows()
         seconds = time.perf_counter() - t0
         self._transitions = valid_transitions(self._windows)
         self.num_refreshes += 1
         self.schedule.refreshed(self.num_samples, cause, self._windows, seconds, self.num_refreshes, previous)
+        self._restored_fingerprint = None
+        self._reported = False  # reported with the synthetic fraction of the batch it serves
+        if cause == "manual":
+            self._report(None)
+
+    def _report(self, fraction: float | None) -> None:
+        self._reported = True
+        report_refresh(type(self).__name__, self.last_refresh, self.source.last_round, logger=self.logger,
+                       synthetic_fraction=fraction)
+
+    def _restored_cause(self) -> str | None:
+        """``"restored"`` when the restored pool was saved under other policy weights."""
+        saved, self._restored_fingerprint = self._restored_fingerprint, None
+        if saved is None or self._windows is None:
+            return None
+        now = policy_fingerprint(self.policy)
+        if now is None or now == saved:
+            return None
+        LOGGER.warning(
+            "CODATransform: the synthetic pool restored by set_extra_state was saved under other policy "
+            "weights (fingerprint %s, now %s): regenerating it for the current policy", saved[:8], now[:8])
+        return "restored"
 
     def _pool_for(self, batch: TensorDictBase) -> TensorDictBase:
         if batch.batch_dims == 1:
@@ -211,22 +376,27 @@ class CODATransform(Transform):
                     f"batches of windows of length {length} need a model horizon of at least "
                     f"{length + 1} (each synthetic step needs its successor); the model has H = {horizon}"
                 )
-            return self._windows[:, :length].exclude("mask")
+            return cut_after_terminal(self._windows[:, :length].exclude("mask"))
         raise ValueError(f"CODATransform expects batches [B] or [B, L], got {list(batch.batch_size)}")
 
     # -------------------------------------------------------------- transform API
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         """On ``sample()``: replace ``round(ratio * B)`` random rows by synthetic rows."""
-        cause = self.schedule.due(self.num_samples, self._windows)
+        cause = self._restored_cause() or self.schedule.due(self.num_samples, self._windows)
         if cause is not None:
             self.refresh(cause)
         self.num_samples += 1
         b = tensordict.shape[0]
         k = int(round(self.ratio * b))
+        if not self._reported:
+            self._report(k / max(b, 1))
         out = tensordict.clone()
         flag_shape = (*out.batch_size, 1)
         if SYNTHETIC not in out.keys():
             out.set(SYNTHETIC, torch.zeros(flag_shape, dtype=torch.bool, device=out.device))
+        if out.batch_dims == 2 and LOSS_MASK not in out.keys(True):
+            out.set(LOSS_MASK, torch.ones(flag_shape, dtype=torch.bool, device=out.device))
+        self.last_synthetic = torch.zeros(b, dtype=torch.bool)
         if k == 0:
             return out
         pool = self._pool_for(tensordict)
@@ -240,9 +410,12 @@ class CODATransform(Transform):
             rows = rows.to(dev)
         replaced = out[pos]
         _check_common_shapes(replaced, rows)
-        fill = conform_to(rows, replaced)  # the batch's keys; zeros where the model has none
+        if IS_INIT not in replaced.keys():
+            rows = rows.exclude(IS_INIT)
+        fill = conform_to(rows, replaced, fill=self.fill)  # the batch's keys (conform_to's rules)
         fill.get(SYNTHETIC).fill_(True)
         out[pos] = fill
+        self.last_synthetic[pos] = True
         return out
 
     def _inv_call(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -263,6 +436,7 @@ class CODATransform(Transform):
             "windows": self._windows,
             "generator": None if self.generator is None else self.generator.get_state(),
             "schedule": self.schedule.state_dict(),
+            "policy_fingerprint": policy_fingerprint(self.policy),
         }
 
     def set_extra_state(self, state: dict) -> None:
@@ -270,6 +444,11 @@ class CODATransform(Transform):
         self.num_refreshes = int(state["num_refreshes"])
         self._windows = state["windows"]
         self._transitions = None if self._windows is None else valid_transitions(self._windows)
+        # the weights the pool was saved under: equal now (weights restored first) -> keep the pool;
+        # else compared again on the next sample (the weights may be loaded after the buffer)
+        saved = state.get("policy_fingerprint")
+        self._restored_fingerprint = None if saved is None or saved == policy_fingerprint(self.policy) else saved
+        self._reported = True
         if state.get("generator") is not None and self.generator is not None:
             self.generator.set_state(state["generator"])
         if "schedule" in state:

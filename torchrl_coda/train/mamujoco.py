@@ -310,7 +310,7 @@ class _Run:
                 guidance_scale=scale if guided else 0.0,  # "diffusion": unguided (SynthER-style)
                 generator=torch.Generator().manual_seed(cfg.seed),
             )
-            self.data.append_transform(self.transform)
+            self.transform.attach(self.data)  # appended, and priority updates skip synthetic rows
             # the on-policy log-likelihood of the pool is scored with the guidance's own log-density
             self.guidance = PolicyGuidance(self.actor, 1.0)
             self.model = model
