@@ -41,11 +41,15 @@ instead of ``rb.append_transform(transform)``): the buffer's ``sample`` then set
 -1 on synthetic rows (TorchRL's "no slot", which ``PrioritizedSampler.update_priority`` skips),
 and its ``update_tensordict_priority`` / ``update_priority`` drop synthetic rows and negative
 indices before they reach the sampler. ``transform.last_synthetic`` is the ``[B]`` mask of the
-synthetic rows of the last batch.
+synthetic rows of the last batch the transform made (with ``prefetch``, a batch made ahead; the
+guard itself reads each batch's own ``"synthetic"`` flag). With a plain ``append_transform`` the
+synthetic rows keep the replaced row's slot: filter ``~batch["synthetic"]`` yourself.
 
 Prefetch. Each generation round guides a frozen copy of the policy taken when the round starts
 (``snapshot_policy=True``, the default), so a buffer with ``prefetch`` (``sample`` in a
-background thread) runs no autograd through the live actor while the learner updates it.
+background thread) runs no autograd through the live actor while the learner updates it. (The
+copy itself, and the staleness checks' forward passes under ``no_grad``, read the live weights:
+with ``prefetch`` they may see an optimizer step half-applied, as any background reader would.)
 
 Checkpoints. ``get_extra_state`` stores the pool with a fingerprint of the policy's weights at
 save time; after ``set_extra_state`` the next ``sample()`` compares it with the current weights:
@@ -64,7 +68,6 @@ the counters instead).
 
 from __future__ import annotations
 
-import functools
 import time
 from typing import Callable, Mapping
 
@@ -75,9 +78,9 @@ from torchrl.envs.transforms import Transform
 from torchrl_coda.data.keys import SYNTHETIC
 from torchrl_coda.diffusion.guidance import PolicyGuidance
 from torchrl_coda.diffusion.model import TrajectoryDiffusion
+from torchrl_coda.replay.priorities import guard_priorities
 from torchrl_coda.replay.progress import LOGGER, report_refresh, report_start
 from torchrl_coda.replay.synthetic import (
-    IS_INIT,
     LOSS_MASK,
     AdaptiveScale,
     RefreshSchedule,
@@ -90,88 +93,11 @@ from torchrl_coda.replay.synthetic import (
     valid_transitions,
 )
 
-_GUARD = "_coda_priority_guard"
-
-
-def _synthetic_rows(data: TensorDictBase) -> torch.Tensor | None:
-    """``[B]`` bool: rows of a batch with a synthetic step (``None`` without the flag)."""
-    flag = data.get(SYNTHETIC, None) if data.batch_dims else None
-    if flag is None:
-        return None
-    return flag.reshape(data.shape[0], -1).any(-1)
-
-
-def guard_priorities(rb) -> None:
-    """Make a replay buffer's priority updates skip synthetic rows (idempotent).
-
-    Wraps, on this buffer instance only, ``sample`` (``"index"`` of synthetic rows set to -1
-    after the buffer writes it; a sampler's ``"is_init"`` set again after synthetic terminals),
-    ``update_tensordict_priority`` (synthetic rows dropped) and
-    ``update_priority`` (entries with a negative index dropped, for 1-D indices).
-    """
-    if getattr(rb, _GUARD, False):
-        return
-    sample, update_td, update = rb.sample, getattr(rb, "update_tensordict_priority", None), rb.update_priority
-
-    @functools.wraps(sample)
-    def guarded_sample(*args, **kwargs):
-        out = sample(*args, **kwargs)
-        data = out[0] if isinstance(out, tuple) else out
-        rows = _synthetic_rows(data) if isinstance(data, TensorDictBase) else None
-        if rows is None or not bool(rows.any()):
-            return out
-        keys = data.keys()
-        if "index" in keys:
-            index = data.get("index").clone()
-            index[rows.to(index.device)] = -1
-            data.set("index", index)
-        if IS_INIT in keys and data.batch_dims == 2 and LOSS_MASK in data.keys(True):
-            # a sampler's "is_init" (SliceSampler: each slice's first step) is written after the
-            # transforms: restart the hidden state after a synthetic terminal again
-            mask = data.get(LOSS_MASK).reshape(data.shape).bool()
-            first_cut = torch.zeros_like(mask)
-            first_cut[:, 1:] = mask[:, :-1] & ~mask[:, 1:]
-            first_cut &= rows.to(mask.device)[:, None]
-            if bool(first_cut.any()):
-                is_init = data.get(IS_INIT).clone()
-                is_init |= first_cut.reshape(is_init.shape).to(is_init.dtype)
-                data.set(IS_INIT, is_init)
-        return out
-
-    @functools.wraps(update)
-    def guarded_update(index, priority, *args, **kwargs):
-        if isinstance(index, torch.Tensor) and index.ndim == 1:
-            keep = index >= 0
-            if not bool(keep.all()):
-                priority = torch.as_tensor(priority)
-                if priority.ndim and priority.shape[0] == index.shape[0]:
-                    priority = priority[keep.to(priority.device)]
-                index = index[keep]
-                if index.numel() == 0:
-                    return None
-        return update(index, priority, *args, **kwargs)
-
-    rb.sample = guarded_sample
-    rb.update_priority = guarded_update
-    if update_td is not None:
-        @functools.wraps(update_td)
-        def guarded_update_td(data, *args, **kwargs):
-            rows = _synthetic_rows(data) if isinstance(data, TensorDictBase) else None
-            if rows is not None and bool(rows.any()):
-                if bool(rows.all()):
-                    return None
-                data = data[~rows.to(data.device) if data.device is not None else ~rows]
-            return update_td(data, *args, **kwargs)
-
-        rb.update_tensordict_priority = guarded_update_td
-    setattr(rb, _GUARD, True)
-
-
 def _check_common_shapes(batch: TensorDictBase, rows: TensorDictBase) -> None:
     """Raise a ``ValueError`` naming the key if synthetic rows do not fit the buffer's batch.
 
-    Keys only the batch has are fine (they are zero-filled on synthetic rows); a key both have
-    must have the same per-row shape (up to broadcasting of the synthetic value).
+    Keys only the batch has are left to :func:`conform_to` (filled by its rules, else an error);
+    a key both have must have the same per-row shape (up to broadcasting of the synthetic value).
     """
     nb, nr = batch.batch_dims, rows.batch_dims
     for key in batch.keys(True, True):
@@ -410,8 +336,6 @@ class CODATransform(Transform):
             rows = rows.to(dev)
         replaced = out[pos]
         _check_common_shapes(replaced, rows)
-        if IS_INIT not in replaced.keys():
-            rows = rows.exclude(IS_INIT)
         fill = conform_to(rows, replaced, fill=self.fill)  # the batch's keys (conform_to's rules)
         fill.get(SYNTHETIC).fill_(True)
         out[pos] = fill
