@@ -261,6 +261,46 @@ def test_steps_after_a_synthetic_terminal_are_cut():
     assert LossModule()._reduce_loss(per_step, tensordict=batch, reduction="mean").item() == 1.0
 
 
+def test_collector_windows_are_cut_after_a_terminal_and_its_buffer_never_sees_those_steps():
+    model, _ = window_model(H)
+    c = CODACollector(model, frames_per_batch=12, total_frames=12, seed=0)
+    generate = c.source.generate_windows
+
+    def terminating(n=None):
+        w = generate(n)
+        term = torch.zeros(*w.shape, 1, dtype=torch.bool)
+        term[:, 1] = True
+        w.set(("next", "terminated"), term)
+        return w
+
+    c.source.generate_windows = terminating
+    batch = next(iter(c))
+    assert batch["collector", "mask"][..., 0].tolist() == [[True, True, False, False]] * 3
+    assert batch["is_init"][..., 0].tolist() == [[False, False, True, False]] * 3
+    rb = ReplayBuffer(storage=LazyTensorStorage(100))
+    d = CODACollector(model, frames_per_batch=12, total_frames=12, seed=0, replay_buffer=rb)
+    d.source.generate_windows = terminating
+    list(d)
+    assert len(rb) == 3 * 2  # steps 0 and 1 of each window; nothing after the terminal
+
+
+def test_collector_batch_restored_under_other_weights_is_regenerated():
+    model, _ = stateless_model()
+    actor = BiasActor(BiasActorConfig(init=(-0.5, -0.5)))
+    c = CODACollector(model, actor, frames_per_batch=8, total_frames=-1, seed=0, refresh_every=10)
+    next(iter(c))
+    state = c.state_dict()
+    other = BiasActor(BiasActorConfig(init=(0.5, 0.5)))
+    d = CODACollector(model, other, frames_per_batch=8, total_frames=-1, seed=0, refresh_every=10)
+    d.load_state_dict(state)
+    next(iter(d))
+    assert d.num_refreshes == 2 and d.last_refresh["cause"] == "restored"
+    e = CODACollector(model, actor, frames_per_batch=8, total_frames=-1, seed=0, refresh_every=10)
+    e.load_state_dict(state)
+    next(iter(e))
+    assert e.num_refreshes == 1
+
+
 def test_maddpg_bc_leaves_cut_steps_out():
     from helpers import mamujoco_batch
     from torchrl_coda.modules import GRUActor, GRUActorConfig, TwinCritic, TwinCriticConfig
