@@ -89,6 +89,35 @@ def test_synthetic_rows_never_reach_a_prioritised_samplers_update():
         assert set(index.tolist()) == set(batch["index"][~syn].tolist())
 
 
+class RecordingSlices(RecordingSampler):
+    """The recording sampler drawing ``SliceSampler`` windows (a prioritised slice sampler's layout)."""
+
+    def __init__(self):
+        super().__init__()
+        self.inner = SliceSampler(slice_len=H - 1, traj_key="episode", strict_length=True, output_layout="batch_time")
+
+    def sample(self, storage, batch_size):
+        return self.inner.sample(storage, batch_size)
+
+    def _set_sample_names(self, data):
+        return self.inner._set_sample_names(data)
+
+
+def test_synthetic_windows_never_reach_a_prioritised_samplers_update():
+    data = window_model(H)[1].clone()
+    data.set("episode", data["episode"].squeeze(-1))
+    sampler = RecordingSlices()
+    rb = make_transform(ratio=0.5).attach(buffer(data=data, sampler=sampler, batch_size=8 * (H - 1)))
+    sampler.calls.clear()
+    batch = rb.sample()
+    syn = batch["synthetic"][:, 0, 0]
+    assert batch.shape == (8, H - 1) and bool((batch["index"][syn] == -1).all())
+    batch.set("td_error", torch.where(syn[:, None], 100.0, 1.0).expand(8, H - 1))
+    rb.update_tensordict_priority(batch)
+    (index, priority), = sampler.calls
+    assert index.numel() == 4 and bool((index >= 0).all()) and bool((priority == 1.0).all())
+
+
 def test_all_synthetic_batch_updates_nothing():
     sampler = RecordingSampler()
     rb = make_transform(ratio=1.0).attach(buffer(sampler=sampler))
