@@ -154,10 +154,9 @@ def main(cfg: Config, out: str | None) -> dict:
             horizon=cfg.seq_len + 1, unet=UNet1DConfig(dim=cfg.diffusion_width),
             sampler=HeunSamplerConfig(num_steps=cfg.sampler_steps)), device=device)
         model.fit(steps=cfg.diffusion_steps, generator=torch.Generator().manual_seed(cfg.seed))
-        data.append_transform(CODATransform(model, actor, ratio=cfg.ratio, refresh_every=cfg.refresh_every,
-                                            num_trajectories=cfg.num_trajectories,
-                                            guidance_scale=cfg.guidance_scale,
-                                            generator=torch.Generator().manual_seed(cfg.seed)))
+        CODATransform(model, actor, ratio=cfg.ratio, refresh_every=cfg.refresh_every,
+                      num_trajectories=cfg.num_trajectories, guidance_scale=cfg.guidance_scale,
+                      generator=torch.Generator().manual_seed(cfg.seed)).attach(data)
         t_fit = time.perf_counter() - t1
         # --- CODA ---
 
