@@ -313,6 +313,7 @@ class BCLoss(LossModule):
     out_keys = ["loss_actor"]
     actor_network: TensorDictModuleBase
     actor_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
 
     @property
     def in_keys(self) -> list[NestedKey]:
