@@ -17,6 +17,8 @@ from pathlib import Path
 
 __all__ = ["collect_runs", "mean_se", "dataset_mean_return", "summarise", "markdown_table", "plot_bars", "plot_curves"]
 
+COLOURS = {"maddpg_bc-none": "tab:green", "maddpg_bc-diffusion": "tab:orange", "maddpg_bc-coda": "tab:blue",
+           "bc-none": "tab:gray"}
 METHOD_LABELS = {
     ("maddpg_bc", "none"): "MADDPG+BC",
     ("maddpg_bc", "diffusion"): "+ unconditional diffusion",
@@ -158,7 +160,8 @@ def plot_bars(summary: dict, path: str | Path) -> None:
     """Paper-style bars: each method's final return as a fraction of the dataset's mean return, ± s.e."""
     plt = _plt()
     datasets = list(summary)
-    methods = sorted({m for e in summary.values() for m in e["methods"]})
+    order = list(COLOURS)
+    methods = sorted({m for e in summary.values() for m in e["methods"]}, key=lambda m: (order.index(m) if m in order else 99, m))
     fig, ax = plt.subplots(figsize=(2.2 + 1.6 * len(datasets), 3.5))
     width = 0.8 / max(len(methods), 1)
     for j, m in enumerate(methods):
@@ -170,7 +173,8 @@ def plot_bars(summary: dict, path: str | Path) -> None:
             xs.append(i + (j - (len(methods) - 1) / 2) * width)
             ys.append(g["mean"] / ref)
             es.append(0.0 if math.isnan(g["se"]) else g["se"] / abs(ref))
-        ax.bar(xs, ys, width, yerr=es, capsize=3, label=METHOD_LABELS.get(tuple(m.split("-", 1)), m))
+        ax.bar(xs, ys, width, yerr=es, capsize=3, label=METHOD_LABELS.get(tuple(m.split("-", 1)), m),
+               color=COLOURS.get(m))
     ax.axhline(1.0, color="k", lw=0.8, ls="--")
     ax.set_xticks(range(len(datasets)), datasets)
     ax.set_ylabel("final return / dataset mean return")
@@ -186,11 +190,11 @@ def plot_curves(summary: dict, path: str | Path) -> None:
     datasets = list(summary)
     fig, axes = plt.subplots(1, len(datasets), figsize=(4.2 * len(datasets), 3.4), squeeze=False)
     for ax, ds in zip(axes[0], datasets):
-        for m, g in sorted(summary[ds]["methods"].items()):
+        for m, g in sorted(summary[ds]["methods"].items(), key=lambda kv: list(COLOURS).index(kv[0]) if kv[0] in COLOURS else 99):
             st = [c["step"] for c in g["curve"]]
             mu = [c["mean"] for c in g["curve"]]
             se = [0.0 if math.isnan(c["se"]) else c["se"] for c in g["curve"]]
-            line, = ax.plot(st, mu, marker="o", label=g["label"])
+            line, = ax.plot(st, mu, marker="o", label=g["label"], color=COLOURS.get(m))
             ax.fill_between(st, [a - b for a, b in zip(mu, se)], [a + b for a, b in zip(mu, se)],
                             color=line.get_color(), alpha=0.2)
         if summary[ds]["dataset_mean_return"]:
