@@ -282,13 +282,13 @@ class _Run:
         self.device = resolve_device(cfg.device)
         torch.manual_seed(cfg.seed)
         self.data = load_windows(cfg)
-        self.env = make_env(cfg, seed=cfg.eval_seed)
+        env = make_env(cfg)  # only its specs: every evaluation builds its own seeded env
         probe = self.data.sample()
-        self.sizes = check_data_against_env(probe, self.env)
+        self.sizes = check_data_against_env(probe, env)
+        env.close()
         n, o = probe["agent", "observation"].shape[-2:]
         a, s = probe["agent", "action"].shape[-1], probe["state"].shape[-1]
         self.actor = GRUActor(GRUActorConfig(n, o, a)).to(self.device)
-        self.env.append_transform(self.actor.make_tensordict_primer())
         if cfg.learner == "maddpg_bc":
             critic = TwinCritic(TwinCriticConfig(s, n, a)).to(self.device)
             self.loss = MADDPGBCLoss(self.actor, critic, MADDPGBCConfig(alpha=cfg.alpha))
