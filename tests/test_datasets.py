@@ -106,3 +106,34 @@ def test_cache_rebuilt_if_incomplete_or_stale(tmp_path):
     _toy_vault(tmp_path / "v.vlt", lengths=[6, 6])
     fresh = VaultDataset(tmp_path / "v.vlt", "toy", batch_size=4, root=cache)
     assert len(fresh) == 12 and fresh.num_episodes == 2
+
+
+def _build_in_child(vault, cache, barrier, out):
+    torch.set_num_threads(1)
+    barrier.wait()  # both children convert at the same moment
+    try:
+        data = VaultDataset(vault, "toy", batch_size=4, root=cache, rebuild=True)
+        out.put(("ok", len(data)))
+    except Exception as err:  # noqa: BLE001 - reported to the parent
+        out.put(("error", repr(err)))
+
+
+def test_concurrent_builds_of_one_cache(tmp_path):
+    """Two runs started side by side on a fresh machine both convert the vault: neither may delete the
+    other's half-written copy (the sweep's second job used to die in ``rmtree``)."""
+    import multiprocessing as mp
+
+    _toy_vault(tmp_path / "v.vlt")
+    ctx = mp.get_context("spawn")
+    barrier, out = ctx.Barrier(2), ctx.Queue()
+    procs = [ctx.Process(target=_build_in_child, args=(tmp_path / "v.vlt", tmp_path / "cache", barrier, out))
+             for _ in range(2)]
+    for p in procs:
+        p.start()
+    results = [out.get(timeout=120) for _ in procs]
+    for p in procs:
+        p.join(timeout=60)
+    assert results == [("ok", sum(LENGTHS))] * 2
+    data = VaultDataset(tmp_path / "v.vlt", "toy", batch_size=4, root=tmp_path / "cache")
+    assert len(data) == sum(LENGTHS)
+    assert not [p for p in (tmp_path / "cache").rglob(".*tmp-*")]  # no leftovers

@@ -173,17 +173,31 @@ class VaultDataset(BaseDatasetExperienceReplay):
             return False
 
     def _build_cache(self, env) -> TensorDict:
+        # Built in a private folder and moved into place only when complete, so that runs started
+        # side by side on a fresh machine (e.g. the sweep's two jobs) never see or delete a half-written
+        # cache: the first to finish installs its copy, the others load it.
         td = load_vault(self.uid_dir, None, fields=self.fields, env=env)
-        if self.data_path.exists():
-            shutil.rmtree(self.data_path)
         self.data_path.parent.mkdir(parents=True, exist_ok=True)
-        td = td.memmap_(self.data_path)
+        tmp = self.data_path.with_name(f".{self.data_path.name}.tmp-{os.getpid()}")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        td.memmap_(tmp)
         marker = {"signature": self._source_signature(), "transitions": td.shape[0],
                   "episodes": int(td.get(EPISODE).max()) + 1 if td.shape[0] else 0}
-        tmp = self.data_path / (MARKER + ".tmp")
-        tmp.write_text(json.dumps(marker))
-        os.replace(tmp, self.data_path / MARKER)  # the marker is written last
-        return td
+        (tmp / MARKER).write_text(json.dumps(marker))
+        if self.data_path.exists():  # a stale cache (or one another process installed meanwhile)
+            old = self.data_path.with_name(f".{self.data_path.name}.old-{os.getpid()}")
+            try:
+                os.replace(self.data_path, old)
+            except FileNotFoundError:
+                old = None
+            if old is not None:
+                shutil.rmtree(old, ignore_errors=True)
+        try:
+            os.replace(tmp, self.data_path)
+        except OSError:  # another process installed a complete copy first: use it
+            shutil.rmtree(tmp, ignore_errors=True)
+        return TensorDict.load_memmap(self.data_path)
 
     # --- conveniences ------------------------------------------------------------------------------
     @property
