@@ -130,12 +130,17 @@ def test_sweep_skips_finished_and_resumes_interrupted(tiny_vault, tmp_path):
     assert run_grid(configs, jobs=2, echo=lambda *_: None) == {"skipped": 4, "ran": 0, "failed": []}
 
 
-def _fake_run(root, ds, learner, method, seed, final, evals):
+def _fake_run(root, ds, learner, method, seed, final, evals, history=None, returns=None):
     folder = root / ds / f"{learner}-{method}" / f"seed{seed}"
     folder.mkdir(parents=True)
+    ev = [{"step": st, "mean": v} for st, v in evals]
+    if returns is not None:
+        for e, r in zip(ev, returns):
+            e["returns"] = r
     s = {"finished": True, "dataset": ds, "learner": learner, "method": method, "seed": seed,
-         "final_return": final, "final_returns": [final], "history": [{"step": 10, "q_data": 1.0}],
-         "evals": [{"step": st, "mean": v} for st, v in evals], "refreshes": [],
+         "final_return": final, "final_returns": [final],
+         "history": history if history is not None else [{"step": 10, "q_data": 1.0}],
+         "evals": ev, "refreshes": [],
          "config": {"vault": str(root / "no.vlt"), "updates": 10, "guidance_scale": "0.6"},
          "seconds": {"train": 1.0, "eval": 0.5, "generation": 0.0, "updates_per_s": 10.0}}
     (folder / "summary.json").write_text(json.dumps(s))
@@ -154,3 +159,56 @@ def test_summary_mean_and_standard_error_on_hand_made_logs(tmp_path):
     assert math.isnan(summary["Replay"]["methods"]["maddpg_bc-coda"]["se"])
     table = markdown_table(summary)
     assert "300.0 ± 152.8 (n=3)" in table and "50.0 (n=1)" in table
+
+
+def test_summary_at_an_update_failed_episodes_and_critic_curve(tmp_path):
+    # two 20-update runs (evaluated at 10 and 20) and one 10-update run; read at update 10
+    hist = lambda k: [{"step": st, "q_data": k * st, "q_policy": k * st - 1} for st in (500, 1000, 1500)]
+    _fake_run(tmp_path, "Replay", "maddpg_bc", "none", 0, 900.0, [(10, 100.0), (20, 900.0)], hist(1.0),
+              [[150.0, 50.0], [900.0, 900.0]])
+    _fake_run(tmp_path, "Replay", "maddpg_bc", "none", 1, 700.0, [(10, 300.0), (20, 700.0)], hist(3.0),
+              [[300.0, 300.0], [700.0, 700.0]])
+    _fake_run(tmp_path, "Replay", "bc", "none", 0, 40.0, [(5, 40.0)])
+    runs = collect_runs(tmp_path)
+    at10 = summarise(runs, at=10, q_reference=False)
+    g = at10["Replay"]["methods"]["maddpg_bc-none"]
+    assert g["final_returns"] == [100.0, 300.0] and g["mean"] == pytest.approx(200.0)
+    assert at10["_left_out"] == {"Replay/bc-none": 1}  # no evaluation at update 10
+    assert [c["step"] for c in g["curve"]] == [10]  # later evaluations cut
+    # critic curve: mean over seeds at every 500th update, cut at update 10 -> nothing after 10
+    assert g["critic_curve"] == []
+    last = summarise(runs, q_reference=False)
+    g = last["Replay"]["methods"]["maddpg_bc-none"]
+    assert g["mean"] == pytest.approx(800.0)
+    assert [(c["step"], c["q_data"], c["q_policy"]) for c in g["critic_curve"]] == [
+        (500, 1000.0, 999.0), (1000, 2000.0, 1999.0), (1500, 3000.0, 2999.0)]
+    # no data card / vault here, so no dataset mean and no failed-episode fraction
+    assert g["diagnostics"]["failed_episode_fraction"] is None
+    assert "800.0 ± 100.0 (n=2)" in markdown_table(last)
+
+
+def test_failed_episodes_counted_against_the_dataset_mean(tmp_path):
+    vault = tmp_path / "v.vlt"
+    vault.mkdir()
+    (vault / "Replay.json").write_text(json.dumps({"return_mean": 1000.0}))
+    _fake_run(tmp_path / "runs", "Replay", "maddpg_bc", "none", 0, 0.0, [(10, 0.0)], returns=[[100.0, 499.0, 501.0, 900.0]])
+    s = json.loads((tmp_path / "runs/Replay/maddpg_bc-none/seed0/summary.json").read_text())
+    s["config"]["vault"] = str(vault)
+    (tmp_path / "runs/Replay/maddpg_bc-none/seed0/summary.json").write_text(json.dumps(s))
+    summary = summarise(collect_runs(tmp_path / "runs"), q_reference=False)
+    d = summary["Replay"]["methods"]["maddpg_bc-none"]["diagnostics"]
+    assert d["failed_episode_fraction"] == pytest.approx(0.5)  # 100 and 499 are below 500
+    assert d["median_episode_return"] == 501.0
+    assert "0.0 (n=1, 0 %)" in markdown_table(summary, fractions=True)
+
+
+def test_discounted_return_to_go_reference_values():
+    import torch
+
+    from torchrl_coda.train.summary import discounted_return_to_go
+
+    reward = torch.tensor([1.0, 1.0, 1.0, 2.0, 2.0])
+    episode = torch.tensor([0, 0, 0, 1, 1])
+    terminated = torch.tensor([False, False, False, True, False])  # a terminal at the start of episode 1
+    g = discounted_return_to_go(reward, episode, terminated, gamma=0.5)
+    assert g.tolist() == [1.75, 1.5, 1.0, 2.0, 2.0]
