@@ -108,6 +108,30 @@ def test_cache_rebuilt_if_incomplete_or_stale(tmp_path):
     assert len(fresh) == 12 and fresh.num_episodes == 2
 
 
+def test_cache_with_two_dim_episode_ids_still_loads(tmp_path):
+    """A cache written when ``"episode"`` was ``[T, 1]`` is read with 1-D ids (no rebuild needed)."""
+    import shutil
+
+    from tensordict import TensorDict
+
+    _toy_vault(tmp_path / "v.vlt")
+    cache = tmp_path / "cache"
+    data = VaultDataset(tmp_path / "v.vlt", "toy", batch_size=4, root=cache)
+    path, marker = data.data_path, (data.data_path / MARKER).read_text()
+    old = TensorDict.load_memmap(path).clone()
+    old.set("episode", old["episode"][:, None].clone())
+    del data
+    shutil.rmtree(path)
+    old.memmap_(path)
+    (path / MARKER).write_text(marker)
+    assert TensorDict.load_memmap(path)["episode"].shape == (sum(LENGTHS), 1)
+    again = VaultDataset(tmp_path / "v.vlt", "toy", batch_size=8, slice_len=4, root=cache)
+    assert again._storage._storage["episode"].shape == (sum(LENGTHS),)
+    torch.manual_seed(0)
+    w = again.sample()
+    assert w["episode"].shape == (8, 4) and bool((w["episode"] == w["episode"][:, :1]).all())
+
+
 def _build_in_child(vault, cache, barrier, out):
     torch.set_num_threads(1)
     barrier.wait()  # both children convert at the same moment

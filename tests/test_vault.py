@@ -72,7 +72,8 @@ def test_transition_layout_and_episode_ends():
     assert td["agent", "observation"].shape == (23, 3, 5)
     assert td["next", "agent", "reward"].shape == (23, 3, 1)
     assert td["next", "done"].shape == (23, 1)
-    assert td[EPISODE].squeeze(-1).tolist() == [0] * 5 + [1] * 8 + [2] * 10
+    assert td[EPISODE].shape == (23,) and td[EPISODE].dtype == torch.int64  # TorchRL's 1-D trajectory ids
+    assert td[EPISODE].tolist() == [0] * 5 + [1] * 8 + [2] * 10
     assert td[NEXT_MISSING].squeeze(-1).nonzero().squeeze(-1).tolist() == [4, 12, 22]
     assert td["next", "terminated"].squeeze(-1).nonzero().squeeze(-1).tolist() == [4]
     assert td["next", "truncated"].squeeze(-1).nonzero().squeeze(-1).tolist() == [12]
@@ -87,6 +88,36 @@ def test_transition_layout_and_episode_ends():
     # returns per episode
     rew = leaves["rewards"][0, :, 0].astype(np.float64)
     np.testing.assert_allclose(episode_returns(td).numpy(), [rew[:5].sum(), rew[5:13].sum(), rew[13:].sum()])
+
+
+def test_slice_sampler_on_episode_ids(tmp_path):
+    """``SliceSampler(traj_key="episode")`` on ``load_vault``'s output: windows inside one episode."""
+    from torchrl.data import LazyTensorStorage, SliceSampler, TensorDictReplayBuffer
+
+    write_vault(tmp_path, "X", _leaves())  # episodes: rows 0..4 (terminal), 5..12 (truncated), 13..22
+    td = load_vault(tmp_path, "X")
+    h = 4
+    rb = TensorDictReplayBuffer(
+        storage=LazyTensorStorage(td.shape[0]),
+        sampler=SliceSampler(traj_key="episode", slice_len=h, strict_length=True, output_layout="batch_time"),
+        batch_size=16 * h,
+    )
+    rb.extend(td)
+    torch.manual_seed(0)
+    starts, last_rows = set(), set()
+    for _ in range(30):
+        w = rb.sample()
+        assert w.shape == (16, h)
+        ep, idx = w[EPISODE], w["index"].reshape(w.shape)  # torchrl 0.15 writes "index" [B, H, 1]
+        assert bool((ep == ep[:, :1]).all())  # one episode per window
+        assert bool((idx[:, 1:] - idx[:, :-1] == 1).all())  # consecutive rows
+        assert torch.equal(ep, td[EPISODE][idx])
+        # an episode end (done, or the vault's unfinished last row) is only ever a window's last step
+        assert not bool(td[NEXT_MISSING].squeeze(-1)[idx[:, :-1]].any())
+        starts.update(idx[:, 0].tolist())
+        last_rows.update(idx[:, -1].tolist())
+    assert starts == set(range(0, 2)) | set(range(5, 10)) | set(range(13, 20))  # every window start
+    assert {4, 12, 22} <= last_rows
 
 
 def test_env_rollout_round_trip(tmp_path):

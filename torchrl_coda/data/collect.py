@@ -165,7 +165,8 @@ def _evaluate(cfg: CollectConfig, learner: MATD3) -> list[float]:
     with set_exploration_type(ExplorationType.DETERMINISTIC), torch.no_grad():
         td = _rollout_episodes(env, learner.actor, cfg.eval_episodes)
     env.close()
-    td.set(EPISODE, torch.cumsum(td.get(("next", "done")).long(), 0) - td.get(("next", "done")).long())
+    done = td.get(("next", "done")).reshape(-1).long()
+    td.set(EPISODE, torch.cumsum(done, 0) - done)
     return episode_returns(td).tolist()
 
 
@@ -338,7 +339,7 @@ def _write_datasets(cfg: CollectConfig, state: dict, log) -> dict[str, dict]:
 
 def _save(cfg, out: Path, uid: str, td: TensorDict, cards: dict, log, **extra) -> None:
     done = td.get(("next", "done")).reshape(-1).long()
-    td.set(EPISODE, (torch.cumsum(done, 0) - done)[:, None])
+    td.set(EPISODE, torch.cumsum(done, 0) - done)
     leaves = transitions_to_leaves(td)
     write_vault(out, uid, leaves, overwrite=True)
     card = _card(cfg, uid, td, leaves, **extra)

@@ -113,13 +113,13 @@ class VaultDataset(BaseDatasetExperienceReplay):
         if rebuild or not self._is_downloaded():
             data = self._build_cache(env)
         else:
-            data = TensorDict.load_memmap(self.data_path)
+            data = _episode_ids_1d(TensorDict.load_memmap(self.data_path))
         if sampler is None and slice_len is not None:
-            # "episode" is stored [T, 1] (DESIGN §3 flag layout); SliceSampler wants 1-D run ids, so
-            # they are passed as a static ``trajectories`` tensor (same effect as traj_key="episode").
+            # the "episode" ids [T] as a static ``trajectories`` tensor: the same windows as
+            # traj_key="episode", without re-reading the column at every sample
             sampler = SliceSampler(
                 slice_len=slice_len,
-                trajectories=data.get(EPISODE).reshape(-1).clone(),
+                trajectories=data.get(EPISODE).clone(),
                 cache_values=True,
                 strict_length=True,
                 truncated_key=None,  # keep the data's own truncation flags
@@ -197,7 +197,7 @@ class VaultDataset(BaseDatasetExperienceReplay):
             os.replace(tmp, self.data_path)
         except OSError:  # another process installed a complete copy first: use it
             shutil.rmtree(tmp, ignore_errors=True)
-        return TensorDict.load_memmap(self.data_path)
+        return _episode_ids_1d(TensorDict.load_memmap(self.data_path))
 
     # --- conveniences ------------------------------------------------------------------------------
     @property
@@ -207,6 +207,14 @@ class VaultDataset(BaseDatasetExperienceReplay):
 
     def __len__(self) -> int:
         return len(self._storage)
+
+
+def _episode_ids_1d(td: TensorDict) -> TensorDict:
+    """Caches written before ``"episode"`` became 1-D hold it as ``[T, 1]``: read it as ``[T]``."""
+    ep = td.get(EPISODE, None)
+    if ep is not None and ep.ndim == 2:
+        td.set(EPISODE, ep.reshape(-1))
+    return td
 
 
 def _vault_factory(dataset_id: str, **kwargs) -> VaultDataset:

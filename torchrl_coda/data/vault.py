@@ -19,13 +19,21 @@ Conversion to TorchRL transitions (DESIGN §3), one row per stored step, batch `
     state [S], ("agent","observation") [N,O], ("agent","action") [N,A],
     ("next","state") [S], ("next","agent","observation") [N,O], ("next","agent","reward") [N,1],
     ("next","agent","done"|"terminated"|"truncated") [N,1], ("next","done"|"terminated"|"truncated") [1],
-    "episode" [1] (int64 episode id, contiguous, starting at 0), "next_missing" [1] (bool)
+    "episode" (int64 episode id per row, contiguous, starting at 0; no trailing dim, as TorchRL's
+    trajectory ids, so ``SliceSampler(traj_key="episode")`` reads it), "next_missing" [1] (bool)
 
 **Last row of an episode.** The vault does not store the observation reached after the last step of an
 episode (as in OG-MARL). That row is *kept* (so its reward and done flags survive and the number of
 transitions equals ``vault_index``); its ``("next", ...)`` observation and state are a copy of the row's
 own and ``"next_missing"`` is ``True``. Terminal rows never bootstrap, so this only matters for
-truncated rows: mask them with ``next_missing`` where a next-state value is needed. The global flags are
+truncated rows (and the unflagged last row of a batch row): mask them with ``next_missing`` where a
+next-state value is needed. ``MADDPGBCLoss`` does (flat batches leave them out; a window's last step
+has no Bellman target, and windows never cross an episode end); TorchRL's stock losses
+(``TD3BCLoss``, ``IQLLoss``) read no such key, so drop those rows before they reach a buffer::
+
+    td = td[~(td["next_missing"] & ~td["next", "terminated"]).squeeze(-1)]
+
+The global flags are
 ``terminated = terminals.any(agents)``, ``truncated = truncations.any(agents)`` and ``done`` their or;
 an episode also ends at the last stored row of each batch row (flagged or not).
 """
@@ -299,7 +307,7 @@ def vault_to_transitions(
     data = {
         GROUP: {"observation": flat(obs).float(), "action": flat(act).float()},
         "next": nxt,
-        EPISODE: torch.as_tensor(episode)[..., None],
+        EPISODE: torch.as_tensor(episode),  # [B*T]: SliceSampler wants 1-D trajectory ids
         NEXT_MISSING: torch.as_tensor(ep_flat.copy())[..., None],
     }
     if fields.state is not None:
