@@ -3,6 +3,7 @@
 ``make_mamujoco_env`` builds::
 
     mamujoco_v1.parallel_env(scenario, agent_conf, ...)
+      -> PadObservationWrapper      (one observation size for all agents, e.g. HalfCheetah "6x1")
       -> ConsistentInfoWrapper      (same info keys at reset and step)
       -> EpisodeSeedWrapper         (optional: seed every reset from a counter, for resumable runs)
       -> PettingZooWrapper(return_state=True, group_map={"agent": [...]})
@@ -17,6 +18,11 @@ Key layout (``torchrl_coda.data.keys``)::
     ("agent", "episode_reward") [N, 1]   running episode return (``RewardSum``)
     ("next", "agent", "reward") [N, 1]   team reward, identical for all agents
     ("next", "done" | "terminated" | "truncated") [1] and the per-agent copies [N, 1]
+
+Agents of one partition may see observations of different sizes (HalfCheetah ``"6x1"``: 9, 9, 8, 9, 9, 8);
+TorchRL's one-group ``[N, O]`` layout needs one size, so shorter observations are padded with trailing
+zeros to the largest (``PadObservationWrapper``). Partitions with one size (``"2x3"``, ``"4x2"``) are
+unchanged.
 
 The time limit (``max_steps``, Gymnasium's ``max_episode_steps``, 1000 by default) ends an episode with
 ``truncated=True, terminated=False``; ``terminated`` is only set by the task itself (e.g. an unhealthy Ant).
@@ -39,6 +45,7 @@ __all__ = [
     "MaMuJoCoConfig",
     "ConsistentInfoWrapper",
     "EpisodeSeedWrapper",
+    "PadObservationWrapper",
     "make_mamujoco_env",
     "SCENARIOS",
 ]
@@ -79,6 +86,67 @@ class MaMuJoCoConfig:
 def _is_numeric_scalar(value: Any) -> bool:
     arr = np.asarray(value)
     return arr.shape == () and (np.issubdtype(arr.dtype, np.number) or arr.dtype == np.bool_)
+
+
+class PadObservationWrapper(BaseParallelWrapper):
+    """Pads every agent's observation with trailing zeros to the largest observation size.
+
+    MaMuJoCo partitions such as HalfCheetah ``"6x1"`` give agents observations of different sizes
+    (9, 9, 8, 9, 9, 8), which TorchRL's ``PettingZooWrapper`` cannot stack into one ``[N, O]`` group
+    (its reset fails on the heterogeneous ``observation``). Agent ``i``'s observation ``o_i`` of size
+    ``O_i`` becomes ``[o_i, 0, ..., 0]`` of size ``O = max_i O_i``; its space is the same ``Box``
+    widened with the space's own extreme bounds on the padded entries. With one size for all agents
+    it changes nothing.
+
+    Args:
+        env: a PettingZoo ``ParallelEnv`` with 1-D ``Box`` observation spaces.
+    """
+
+    def __init__(self, env):
+        super().__init__(env)
+        from gymnasium.spaces import Box
+
+        self._spaces = {}
+        sizes = {a: int(np.prod(env.observation_space(a).shape)) for a in env.possible_agents}
+        self.obs_dim = max(sizes.values())
+        for agent, size in sizes.items():
+            space = env.observation_space(agent)
+            if len(space.shape) != 1:
+                raise ValueError(f"PadObservationWrapper needs 1-D observations, agent {agent!r} has {space.shape}")
+            pad = self.obs_dim - size
+            if pad == 0:
+                self._spaces[agent] = space
+                continue
+            # the padded entries get the space's widest bounds (MaMuJoCo's are all infinite), so every
+            # agent's space keeps one kind (TorchRL cannot stack a bounded spec with an unbounded one)
+            low = np.concatenate([space.low, np.full(pad, space.low.min(), space.dtype)])
+            high = np.concatenate([space.high, np.full(pad, space.high.max(), space.dtype)])
+            self._spaces[agent] = Box(low=low, high=high, dtype=space.dtype)
+        self.padded = any(s < self.obs_dim for s in sizes.values())
+
+    def observation_space(self, agent):
+        return self._spaces[agent]
+
+    def _pad(self, obs: dict) -> dict:
+        if not self.padded:
+            return obs
+        out = {}
+        for agent, o in obs.items():
+            o = np.asarray(o)
+            pad = self.obs_dim - o.shape[-1]
+            out[agent] = np.concatenate([o, np.zeros(pad, o.dtype)]) if pad else o
+        return out
+
+    def reset(self, seed=None, options=None):
+        obs, infos = self.env.reset(seed=seed, options=options)
+        return self._pad(obs), infos
+
+    def step(self, actions):
+        obs, rew, term, trunc, infos = self.env.step(actions)
+        return self._pad(obs), rew, term, trunc, infos
+
+    def state(self):
+        return self.env.state()
 
 
 class ConsistentInfoWrapper(BaseParallelWrapper):
@@ -172,7 +240,7 @@ def _make_parallel_env(config: MaMuJoCoConfig):
         env = mamujoco_v1.parallel_env(
             config.scenario, config.agent_conf, agent_obsk=config.agent_obsk, **kwargs
         )
-    env = ConsistentInfoWrapper(env)
+    env = ConsistentInfoWrapper(PadObservationWrapper(env))
     if config.episode_seeds:
         env = EpisodeSeedWrapper(env, base_seed=config.seed)
     return env
@@ -193,8 +261,8 @@ def make_mamujoco_env(
     """Builds a MaMuJoCo TorchRL env with float32 observations/state and an episode-return counter.
 
     Args:
-        scenario: MuJoCo task, e.g. ``"HalfCheetah"`` (2HalfCheetah with ``"2x3"``) or ``"Ant"``
-            (4Ant with ``"4x2"``).
+        scenario: MuJoCo task, e.g. ``"HalfCheetah"`` (2HalfCheetah with ``"2x3"``, 6HalfCheetah with
+            ``"6x1"``) or ``"Ant"`` (4Ant with ``"4x2"``).
         agent_conf: MaMuJoCo agent partition.
         agent_obsk: observation depth per agent.
         seed: if given, the env is seeded with it (``env.set_seed``, i.e. ``reset(seed=seed)``).
