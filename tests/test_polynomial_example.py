@@ -105,3 +105,28 @@ def test_cfg_samples_concentrate_near_the_given_theta(figure_run):
         a = s["agent", "action"][:, 0, :, 0]
         assert torch.allclose(a.mean(0), torch.tensor(theta), atol=0.08), (theta, a.mean(0))
         assert bool((a.std(0) < 0.2).all())
+
+
+def test_library_run_game_takes_a_users_dataset():
+    """The experiment is library code: ``run_game`` trains every method on the dataset it is given."""
+    from torchrl_coda.data import PolynomialDatasetConfig, make_polynomial_dataset
+    from torchrl_coda.envs import make_game
+    from torchrl_coda.train.polynomial_games import PolynomialExperimentConfig, run_game
+
+    game = make_game("twin_peaks")
+    data = make_polynomial_dataset(game, PolynomialDatasetConfig(behaviour="uniform", size=500),
+                                   torch.Generator().manual_seed(3))
+    data["agent", "action"][:, 0] = data["agent", "action"][:, 0].clamp(0.2, 1.0)  # a skewed dataset of our own
+    cfg = PolynomialExperimentConfig(quick=True, methods=("none", "coda_guidance"), workers=1, out="")
+    res = run_game(game, cfg, data=data)
+    assert res["dataset"]["behaviour"] == "given" and res["dataset"]["size"] == 500
+    assert res["dataset"]["mean"][0] == pytest.approx(float(data["agent", "action"][:, 0, 0].mean()), abs=1e-6)
+    assert set(res["methods"]) == {"none", "coda_guidance"}
+    assert all(math.isfinite(r) for m in res["methods"].values() for r in m["final_return"])
+
+    with pytest.raises(ValueError, match=r"\('agent', 'action'\)"):
+        run_game(game, cfg, data=data.exclude(("agent", "action")))
+    bad = data.clone()
+    bad["agent", "action"] *= 3
+    with pytest.raises(ValueError, match=r"\[-1, 1\]"):
+        run_game(game, cfg, data=bad)
