@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -44,6 +45,7 @@ import torch
 
 from torchrl_coda.cli import config_from_args
 from torchrl_coda.envs import make_game
+from torchrl_coda.train.summary import mean_se
 from torchrl_coda.train.polynomial_games import (  # noqa: F401 - re-exported for tests and benchmarks
     METHODS,
     PolynomialExperimentConfig,
@@ -103,6 +105,18 @@ def plot(results: dict, out: str) -> list[str]:
     return paths
 
 
+def table(results: dict) -> str:
+    """Markdown: final return per game and method, mean ± s.e. over seeds, and the per-seed range."""
+    lines = ["| game | method | final R, mean ± s.e. (n) | min .. max over seeds |", "|---|---|---|---|"]
+    for name, res in results.items():
+        for method, m in res["methods"].items():
+            mean, se = mean_se(m["final_return"])
+            se_txt = "" if math.isnan(se) else f" ± {se:.3f}"
+            lines.append(f"| {name} (R* = {res['optimal_return']:.3f}) | {method} | {mean:.3f}{se_txt} "
+                         f"(n={len(m['final_return'])}) | {min(m['final_return']):.3f} .. {max(m['final_return']):.3f} |")
+    return "\n".join(lines)
+
+
 def summary(results: dict) -> str:
     lines = []
     for name, res in results.items():
@@ -143,7 +157,10 @@ def main(cfg: PolynomialExperimentConfig) -> dict:
     with open(os.path.join(cfg.out, "results.json"), "w") as f:
         json.dump(report, f, indent=1)
     report["plots"] = plot(results, cfg.out)
+    with open(os.path.join(cfg.out, "table.md"), "w") as f:
+        f.write(table(results) + "\n")
     print(summary(results))
+    print(table(results))
     print(f"wall time {wall:.1f} s; results in {os.path.join(cfg.out, 'results.json')}")
     return report
 

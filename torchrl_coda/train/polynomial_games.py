@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
-from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+from torchrl.data import TensorDictReplayBuffer, TensorStorage
 from tqdm.auto import tqdm
 
 from torchrl_coda.data.polynomial import PolynomialDatasetConfig, make_polynomial_dataset
@@ -48,7 +48,7 @@ class PolynomialExperimentConfig:
 
     games: tuple[str, ...] = ("multiplication", "twin_peaks")
     methods: tuple[str, ...] = METHODS
-    seeds: int = 3
+    seeds: int = 5  # the baselines that depend on a diffusion fit vary from seed to seed (and machine)
     behaviour: str = "uniform"  # offline behaviour distribution (full coverage, centred)
     dataset_size: int = 4000  # paper: 4000 transitions
     diffusion_steps: int = 800
@@ -140,8 +140,9 @@ def run_one(game, method, data, models, cfg: PolynomialExperimentConfig, seed: i
     gen = torch.Generator().manual_seed(seed)
     actor = BiasActor()
     loss = MADDPGLoss(actor, KnownRewardCritic(game.reward))
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(data.shape[0]), batch_size=cfg.batch_size)
-    rb.extend(data)
+    # the offline data as the buffer's storage (a TensorStorage over it: no copy-in, and none of the
+    # "Initialized LazyTensorStorage" INFO lines a lazy storage logs once per run into the progress bars)
+    rb = TensorDictReplayBuffer(storage=TensorStorage(data.clone()), batch_size=cfg.batch_size)
     transform = None
     if method != "none":
         syn = SyntheticConfig(num_trajectories=cfg.num_synthetic, cfg_scale=cfg.cfg_scale)
