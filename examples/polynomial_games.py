@@ -117,6 +117,22 @@ def table(results: dict) -> str:
     return "\n".join(lines)
 
 
+def compact(report: dict) -> dict:
+    """The figures of ``results.json`` without the per-update paths (small enough to commit)."""
+    keep = ("final_return", "updates_to_optimum", "num_refreshes", "largest_return_drop", "seconds")
+    games = {}
+    for name, res in report["games"].items():
+        methods = {}
+        for method, m in res["methods"].items():
+            mean, se = mean_se(m["final_return"])
+            methods[method] = {**{k: m[k] for k in keep}, "mean": mean, "se": se,
+                               "reached_theta": [s["reached_theta"] for s in m["seeds"]],
+                               "seeds": [s["seed"] for s in m["seeds"]]}
+        games[name] = {"optimal_return": res["optimal_return"], "dataset": res["dataset"],
+                       "diffusion_fit_seconds": res["diffusion_fit_seconds"], "methods": methods}
+    return {"config": report["config"], "wall_seconds": report["wall_seconds"], "games": games}
+
+
 def summary(results: dict) -> str:
     lines = []
     for name, res in results.items():
@@ -159,6 +175,8 @@ def main(cfg: PolynomialExperimentConfig) -> dict:
     report["plots"] = plot(results, cfg.out)
     with open(os.path.join(cfg.out, "table.md"), "w") as f:
         f.write(table(results) + "\n")
+    with open(os.path.join(cfg.out, "summary.json"), "w") as f:
+        json.dump(compact(report), f, indent=1)
     print(summary(results))
     print(table(results))
     print(f"wall time {wall:.1f} s; results in {os.path.join(cfg.out, 'results.json')}")
