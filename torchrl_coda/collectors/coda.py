@@ -175,6 +175,10 @@ class CODACollector(BaseCollector):
             (:mod:`torchrl_coda.replay.progress`).
         snapshot_policy: guide each round with a frozen copy of the policy
             (:class:`~torchrl_coda.replay.synthetic.SyntheticConfig`).
+        distributed: inside a ``torch.distributed`` job, generate each batch sharded across the
+            ranks and gathered on every rank (``True`` or a ``DistributedConfig``;
+            :class:`~torchrl_coda.replay.synthetic.SyntheticConfig`); every rank must iterate
+            the collector in step.
 
     Attributes:
         num_refreshes: batches generated so far.
@@ -209,6 +213,7 @@ class CODACollector(BaseCollector):
         fill: Mapping | None = None,
         logger=None,
         snapshot_policy: bool = True,
+        distributed=False,
     ):
         super().__init__()
         self.config = CODACollectorConfig(frames_per_batch, total_frames, guidance_scale, schedule, cfg_scale,
@@ -221,7 +226,8 @@ class CODACollector(BaseCollector):
                 raise ValueError("guidance_scale='auto' needs a policy to guide toward (policy=)")
             guidance = PolicyGuidance(policy, scale, schedule=schedule) if policy is not None else None
             source = SyntheticSource(model, guidance=guidance, condition=condition,
-                                     config=SyntheticConfig(cfg_scale=cfg_scale, snapshot_policy=snapshot_policy),
+                                     config=SyntheticConfig(cfg_scale=cfg_scale, snapshot_policy=snapshot_policy,
+                                                            distributed=distributed),
                                      adaptive=adaptive)
         elif policy is not None and source.policy is not policy:
             raise ValueError("policy= differs from the policy of source=; give one of them")

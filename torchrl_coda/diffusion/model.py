@@ -224,6 +224,7 @@ class TrajectoryDiffusion(torch.nn.Module):
         checkpoint_every: int = 1000,
         callback: Callable[[int, float], None] | None = None,
         resume_from: str | os.PathLike | None = None,
+        distributed=None,
     ) -> list[float]:
         """Train the denoiser for ``steps`` Adam steps on random windows of the data.
 
@@ -263,6 +264,11 @@ class TrajectoryDiffusion(torch.nn.Module):
             callback: called as ``callback(step, loss)`` after every step.
             resume_from: a checkpoint written by :meth:`save` / a previous fit to continue from.
                 Its generator state is loaded into ``generator`` (or a new generator).
+            distributed: a :class:`~torchrl_coda.diffusion.distributed.DistributedConfig`: fit
+                data-parallel over the ``torch.distributed`` process group (DDP, the global
+                batch sharded over ranks, one seeded stream per shard;
+                :func:`~torchrl_coda.diffusion.distributed.fit_distributed`); then pass no
+                ``generator``. ``None`` (default): this process alone, as above.
 
         Returns:
             The loss of each step run by this call.
@@ -271,6 +277,16 @@ class TrajectoryDiffusion(torch.nn.Module):
             ValueError: no data, a condition mismatch, a checkpoint of another configuration,
                 or ``steps < 0``.
         """
+        if distributed is not None:
+            if generator is not None:
+                raise ValueError("a distributed fit draws from one stream per shard, seeded by "
+                                 "DistributedConfig.seed: pass no generator")
+            from torchrl_coda.diffusion.distributed import fit_distributed
+
+            return fit_distributed(self, data, steps, config=distributed, condition=condition,
+                                   progress=progress, checkpoint_path=checkpoint_path,
+                                   checkpoint_every=checkpoint_every, callback=callback,
+                                   resume_from=resume_from)
         if resume_from is not None:
             state = load_checkpoint(resume_from, map_location=self.device)
             _require_model_checkpoint(state, resume_from)
@@ -335,17 +351,28 @@ class TrajectoryDiffusion(torch.nn.Module):
             signal.raise_signal(pending[0])
         return losses
 
-    def _train_step(self, condition: Condition | None, generator: torch.Generator | None) -> float:
-        """One Adam step on a random batch of windows; returns the loss."""
+    def _draw_batch(self, condition: Condition | None, generator: torch.Generator | None,
+                    batch_size: int | None = None):
+        """A random batch of normalised windows ``[b, C, H]`` and its condition and dropout mask.
+
+        Draws, in this order, the window indices and (conditional models) the condition and its
+        dropout mask from ``generator``; ``batch_size`` defaults to ``config.batch_size``.
+        """
         h, dev = self.config.horizon, self.device
         starts, norm, raw = self._data["starts"], self._data["norm"], self._data["raw"]
-        pick = randint(starts.numel(), (self.config.batch_size,), generator, device=dev)
+        b = self.config.batch_size if batch_size is None else batch_size
+        pick = randint(starts.numel(), (b,), generator, device=dev)
         x = gather_windows(norm, starts[pick], h)
         cond = mask = None
         if condition is not None:
             windows = self.layout.from_channels(gather_windows(raw, starts[pick], h))
             cond = condition(windows, generator).to(dev, torch.float32)
             mask = rand(x.shape[0], generator, device=dev) >= self.config.cond_dropout
+        return x, cond, mask
+
+    def _train_step(self, condition: Condition | None, generator: torch.Generator | None) -> float:
+        """One Adam step on a random batch of windows; returns the loss."""
+        x, cond, mask = self._draw_batch(condition, generator)
         loss = edm_loss(self.denoiser, x, self.config.loss, cond=cond, cond_mask=mask,
                         generator=generator)
         self.optimizer.zero_grad(set_to_none=True)

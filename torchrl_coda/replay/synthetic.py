@@ -44,6 +44,16 @@ log-density (:meth:`PolicyGuidance.trajectory_log_prob`), has fallen by more tha
 since generation: ``l_{pi_r}(pool) - l_{pi_t}(pool) > stale_nats``. Each check costs one forward of
 the actor on the probe (no sampling); each refresh and its cause (``"first"``, ``"period"``,
 ``"stale"``, ``"manual"``) is recorded in :attr:`RefreshSchedule.last_refresh` for a logger.
+
+Across processes (``SyntheticConfig(distributed=True)`` inside a ``torch.distributed`` job, e.g.
+launched with ``torchrun``): each round draws one seed from the source's generator (rank 0's
+value is broadcast) and generates its trajectories sharded over the ranks, every rank the
+trajectories of its own shards with its own stream, all gathered so that every rank holds the
+whole round (:func:`~torchrl_coda.diffusion.distributed.sample_channels_distributed`). The
+adaptive probe runs on every rank with the broadcast probe seed and rank 0's choice of lambda is
+used everywhere; a staleness check regenerates on every rank when it is stale on any rank. Every
+rank must call the source (or its transform / collector) the same number of times; with no
+process group the flag changes nothing.
 """
 
 from __future__ import annotations
@@ -59,6 +69,14 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_coda.data.trajectories import MASK, TrajectoryLayout
+from torchrl_coda.diffusion.distributed import (
+    DistributedConfig,
+    any_rank,
+    broadcast_float,
+    broadcast_seed,
+    process_group_initialized,
+    sample_channels_distributed,
+)
 from torchrl_coda.diffusion.guidance import PolicyGuidance
 from torchrl_coda.diffusion.model import TrajectoryDiffusion
 from torchrl_coda.replay.rows import (  # noqa: F401 - re-exported: the shaping of synthetic rows
@@ -87,16 +105,26 @@ class SyntheticConfig:
             autograd through the parameters the learner is updating, which makes a buffer with
             ``prefetch`` (generation in a background thread) safe. ``False``: guide with the live
             actor (saves one copy of the actor per round; then do not use ``prefetch``).
+        distributed: inside a ``torch.distributed`` process group, generate each round sharded
+            across the ranks and gathered on every rank (``True``, or a
+            :class:`~torchrl_coda.diffusion.distributed.DistributedConfig` for its
+            ``num_shards`` / ``generator_device``; see the module docstring). ``False`` (default),
+            or no process group: this process generates alone. Do not combine with a buffer's
+            ``prefetch`` (collectives from a background thread).
     """
 
     num_trajectories: int = 1000
     cfg_scale: float = 1.0
     use_ema: bool = True
     snapshot_policy: bool = True
+    distributed: bool | DistributedConfig = False
 
     def __post_init__(self):
         if self.num_trajectories < 1:
             raise ValueError(f"SyntheticConfig.num_trajectories must be >= 1, got {self.num_trajectories}")
+        if not isinstance(self.distributed, (bool, DistributedConfig)):
+            raise TypeError("SyntheticConfig.distributed must be a bool or a DistributedConfig, got "
+                            f"{type(self.distributed).__name__}")
 
 
 def policy_fingerprint(policy) -> str | None:
@@ -340,6 +368,15 @@ class SyntheticSource:
         """The live policy that guidance follows (``None`` without policy guidance)."""
         return None if self.guidance is None else self.guidance.policy
 
+    @property
+    def sharded(self) -> bool:
+        """Whether rounds are generated across the ranks (``distributed`` set and a process group up)."""
+        return self.config.distributed is not False and process_group_initialized()
+
+    def _distributed_config(self) -> DistributedConfig:
+        d = self.config.distributed
+        return d if isinstance(d, DistributedConfig) else DistributedConfig()
+
     @torch.no_grad()
     def generate_windows(self, n: int | None = None) -> TensorDictBase:
         """``[n, H]`` synthetic windows for the current policy (``"synthetic"`` True).
@@ -356,14 +393,13 @@ class SyntheticSource:
             record = self.probe_scales(guidance)
             guidance = guidance.with_scale(record["guidance_scale"])
         t0 = time.perf_counter()
-        windows = self.model.sample(
-            n,
-            guidance=guidance,
-            cond=cond,
-            cfg_scale=self.config.cfg_scale,
-            generator=self.generator,
-            use_ema=self.config.use_ema,
-        )
+        kwargs = dict(guidance=guidance, cond=cond, cfg_scale=self.config.cfg_scale, use_ema=self.config.use_ema)
+        if self.sharded:
+            seed = broadcast_seed(self.generator)
+            windows = self.model.layout.from_channels(sample_channels_distributed(
+                self.model, n, seed=seed, config=self._distributed_config(), **kwargs))
+        else:
+            windows = self.model.sample(n, generator=self.generator, **kwargs)
         self.num_generated += n
         self.num_rounds += 1
         self.last_round = {
@@ -427,7 +463,7 @@ class SyntheticSource:
         realism, kind = self._realism_check()
         t0 = time.perf_counter()
         gen_device = self.generator.device if self.generator is not None else torch.device("cpu")
-        seed = int(randint(2**62, (1,), self.generator))
+        seed = broadcast_seed(self.generator) if self.sharded else int(randint(2**62, (1,), self.generator))
         grid, lls, mismatch = [], [], []
         stopped = False
         for lam in a.grid:
@@ -447,8 +483,9 @@ class SyntheticSource:
                 break
         index, admissible = choose_scale(grid, lls, mismatch if realism is not None else None,
                                          a.realism_tolerance)
+        chosen = broadcast_float(grid[index]) if self.sharded else grid[index]  # rank 0's choice
         return {
-            "guidance_scale": grid[index],
+            "guidance_scale": chosen,
             "grid": grid,
             "log_likelihood": lls,
             "realism": mismatch if realism is not None else None,
@@ -584,6 +621,8 @@ class RefreshSchedule:
         drop = None if now is None or self.reference is None else self.reference - now
         stale = (self.stale_nats is not None and drop is not None and math.isfinite(drop)
                  and drop > self.stale_nats)
+        if self.source.sharded:  # every rank regenerates together (the round is a collective)
+            stale = any_rank(stale)
         self.last_check = {"step": int(step), "log_likelihood": now, "reference": self.reference,
                            "drop": drop, "stale": bool(stale)}
         return self.last_check

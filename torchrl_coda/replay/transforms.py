@@ -149,6 +149,10 @@ class CODATransform(Transform):
             (:mod:`torchrl_coda.replay.progress`); ``None``: the ``"torchrl_coda"`` log lines only.
         snapshot_policy: guide each round with a frozen copy of the policy (safe with
             ``prefetch``; :class:`~torchrl_coda.replay.synthetic.SyntheticConfig`).
+        distributed: inside a ``torch.distributed`` job, generate each pool sharded across the
+            ranks and gathered on every rank (``True`` or a ``DistributedConfig``;
+            :class:`~torchrl_coda.replay.synthetic.SyntheticConfig`); every rank must sample
+            its buffer the same number of times, and not with ``prefetch``.
 
     Attributes:
         num_samples, num_refreshes: ``sample()`` calls and pool generations so far.
@@ -178,6 +182,7 @@ class CODATransform(Transform):
         fill: Mapping | None = None,
         logger=None,
         snapshot_policy: bool = True,
+        distributed=False,
     ):
         super().__init__(in_keys=[], out_keys=[SYNTHETIC])
         if not 0.0 <= float(ratio) <= 1.0:
@@ -196,7 +201,7 @@ class CODATransform(Transform):
                 guidance=guidance,
                 condition=condition,
                 config=SyntheticConfig(num_trajectories=num_trajectories, cfg_scale=cfg_scale,
-                                       snapshot_policy=snapshot_policy),
+                                       snapshot_policy=snapshot_policy, distributed=distributed),
                 generator=generator,
                 adaptive=adaptive,
             )
