@@ -43,3 +43,23 @@ def test_mamujoco_steering_quick(tmp_path):
         assert max(r["mean"]) <= -0.5 * 20 * 6 * math.log(2 * math.pi) + 1e-6, name
     assert (tmp_path / "steering.png").stat().st_size > 10_000
     assert (tmp_path / "diffusion.pt").exists()
+
+
+def test_distributed_diffusion_two_processes(tmp_path):
+    """examples/distributed_diffusion.py under torchrun (2 gloo processes), on random-rollout data."""
+    import pytest
+
+    pytest.importorskip("gymnasium_robotics")
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    out = tmp_path / "dd"
+    proc = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+         str(REPO / "examples" / "distributed_diffusion.py"), "--vault", str(tmp_path / "none.vlt"),
+         "--steps", "3", "--batch-size", "8", "--num-windows", "6", "--out", str(out)],
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    result = json.loads(out.with_suffix(".json").read_text())
+    assert result["world_size"] == 2 and result["generated"] == [6, 21]  # every rank holds all 6
+    assert len(result["losses"]) == 3 and all(math.isfinite(v) for v in result["losses"])
+    assert out.with_suffix(".pt").exists()  # rank 0's checkpoint
