@@ -11,7 +11,9 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import logging
 import signal
+import time
 from typing import Callable
 
 import torch
@@ -36,6 +38,8 @@ from torchrl_coda.diffusion.schedule import karras_sigmas
 from torchrl_coda.diffusion.unet1d import TemporalUNet1D
 from torchrl_coda.checkpoint import atomic_save, install_deferring_handlers, load_checkpoint
 from torchrl_coda.utils import rand, randint, randn, resolve_device
+
+LOGGER = logging.getLogger("torchrl_coda")
 
 Condition = Callable[[TensorDictBase, torch.Generator | None], torch.Tensor]
 CHECKPOINT_FORMAT = 2  # 2 adds the training generator's state and the fit target (1 still loads)
@@ -197,15 +201,20 @@ class TrajectoryDiffusion(torch.nn.Module):
                     "smaller horizon"
                 )
         flat = flat.to(self.device)
-        if not bool(self.normalizer.fitted):
+        t0 = time.perf_counter()
+        LOGGER.info("prepare_data: %d transitions x %d channels -> %d windows of H = %d; normalising%s",
+                    flat.shape[0], flat.shape[1], starts.numel(), h,
+                    "" if bool(self.normalizer.fitted) else " (fitting the CDF normaliser first)")
+        first = not bool(self.normalizer.fitted)
+        if first:
             self.normalizer.fit(flat)
-            if self.config.sigma_data is None:
-                z = self.normalizer(flat.T).T
-                sd = float(z.std())
-                self.denoiser.sigma_data.fill_(sd if sd > 1e-3 else 1.0)
-                self.ema.module.sigma_data.fill_(float(self.denoiser.sigma_data))
-        self._data = {"raw": flat, "norm": self.normalizer(flat.T).T.contiguous(),
-                      "starts": starts.to(self.device)}
+        z = self.normalizer(flat.T).T.contiguous()  # the normalised data, computed once
+        if first and self.config.sigma_data is None:  # sigma_data is measured with the normaliser's fit
+            sd = float(z.std())
+            self.denoiser.sigma_data.fill_(sd if sd > 1e-3 else 1.0)
+            self.ema.module.sigma_data.fill_(float(self.denoiser.sigma_data))
+        self._data = {"raw": flat, "norm": z, "starts": starts.to(self.device)}
+        LOGGER.info("prepare_data: done in %.1f s", time.perf_counter() - t0)
 
     @property
     def num_windows(self) -> int:
