@@ -23,7 +23,7 @@ import polynomial_games  # noqa: E402
 def main() -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", default="benchmarks/results/polynomial_games.json")
-    p.add_argument("--seeds", type=int, default=3)
+    p.add_argument("--seeds", type=int, default=polynomial_games.Config.seeds, help="seeds (the example's default)")
     args = p.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         report = polynomial_games.main(polynomial_games.Config(seeds=args.seeds, out=tmp))
