@@ -1,90 +1,233 @@
-"""Sampler cost on 2HalfCheetah-shaped trajectories, against the machine's compute floor.
+"""Sampler cost on 2HalfCheetah-shaped trajectories, against the machine's compute floor and k-diffusion.
 
 Generates ``n`` trajectories of C = 17 + 2*12 + 2*3 + 1 + 1 = 49 channels and H = 20 steps with
-EDM's Heun sampler (40 steps = 79 network calls) and the paper's U-Net (width 16, 2 levels):
+EDM's Heun sampler (40 steps = 79 network calls) and the paper's U-Net (width 16, 2 levels), and
+times, in one process, with the rows' repeats interleaved (one round = every row once, in order):
 
-* ``unguided``  - ``TrajectoryDiffusion.sample_channels``;
-* ``guided``    - the same with CODA policy guidance through the paper's actor
-                  (per-agent Linear 64 -> GRU 64 -> Linear -> tanh, :class:`GRUActor`);
-* ``bare``      - 79 plain forwards of the preconditioned network on the same batch.
+* ``bare``             - 79 forwards of the preconditioned network (``EDMPrecond`` around
+                         ``TemporalUNet1D``) on one batch, no sampler;
+* ``bare_reference``   - the same with the *reference network*: today's U-Net as it was before the
+                         fast forward, frozen in ``benchmarks/reference_unet.py`` (same weights);
+* ``unguided``         - ``TrajectoryDiffusion.sample_channels`` (sampler + network + inverse
+                         normaliser: what a user calls);
+* ``guided``           - the same with CODA policy guidance through the paper's actor (per-agent
+                         Linear 64 -> GRU 64 -> Linear -> tanh, :class:`GRUActor`, scale 0.6);
+* ``k_diffusion``      - k-diffusion's ``sample_heun`` driving the reference network with the same
+                         sigmas and churn (S_churn 80, S_min 0.05, S_max 50, S_noise 1.003): the
+                         reference sampler + the reference network, end to end. Skipped, and said so
+                         in the JSON, when k-diffusion is not installed (it is not a dependency:
+                         ``pip install --no-deps k-diffusion==0.1.1``; its optional imports that this
+                         benchmark never uses - torchvision, scipy, einops, ... - are stubbed for the
+                         import only when absent);
+* ``fit_steps`` / ``fit_steps_reference`` - 5 EDM-loss forward + backward passes on a batch of
+                         ``n`` windows (the paper's training batch is 1000), fast and reference
+                         network (no optimiser step: the network's share of a fit step).
 
-It also counts the network's FLOPs per forward (``torch.utils.flop_counter``) and measures the
-float32 matmul rate, so that each time is printed beside the compute floor
-``total FLOPs / matmul rate``. Weights are untrained: the cost does not depend on them.
+Floors. ``torch.utils.flop_counter.FlopCounterMode`` counts the network's FLOPs per forward on the
+reference network (the maths: the fast network does the same multiply-adds, and its count reads
+0.4 % more, a matrix-vector product for its LayerNorm variances, less the weight-only products it
+caches between calls; both counts are in the JSON), the fit step's
+(forward + backward) and the guidance's per step (actor forward + backward). Before every
+round a float32 1024x1024 matmul loop measures the machine's rate *at the timing's own thread
+count*, so each repeat is set against a rate measured next to it:
+``floor = FLOPs / rate`` and ``ratio_i = t_i / floor_i``; the tables use medians over repeats.
+
+Clocks. Every time is taken on the wall clock (what a user waits for) and on the process CPU
+clock (``time.process_time``: on cores shared with other jobs it counts only the time this process
+ran, so ratios of CPU times are steadier there). The targets of issue 13 are read on the wall
+clock on free cores; on loaded cores read the CPU-clock ratios beside them.
+
+Weights are untrained but perturbed (seeded) so that the zero-initialised output layer is not
+zero: the cost does not depend on them, and the JSON records ``max |D - D_reference|`` on the
+benchmark batch (the two networks compute the same function).
 
     python benchmarks/sampler.py --out benchmarks/results/sampler.json
+    OMP_NUM_THREADS=1 python benchmarks/sampler.py --threads 1 --n 200 --repeats 3 --out /tmp/s.json
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
+import importlib
+import importlib.abc
+import importlib.machinery
+import importlib.metadata
+import importlib.util
 import json
 import os
 import platform
+import statistics
+import sys
 import time
+import types
+from pathlib import Path
 
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from torchrl_coda import DiffusionConfig, PolicyGuidance, TrajectoryDiffusion, TrajectoryLayout
-from torchrl_coda.modules import GRUActor, GRUActorConfig
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+from reference_unet import reference_denoiser_like  # noqa: E402
+
+from torchrl_coda import DiffusionConfig, PolicyGuidance, TrajectoryDiffusion, TrajectoryLayout  # noqa: E402
+from torchrl_coda.diffusion.loss import edm_loss  # noqa: E402
+from torchrl_coda.diffusion.schedule import karras_sigmas  # noqa: E402
+from torchrl_coda.modules import GRUActor, GRUActorConfig  # noqa: E402
+
+# k-diffusion's own imports that its samplers never use; stubbed only while it imports, when absent
+K_DIFFUSION_OPTIONAL = ("accelerate", "clean_fid", "cleanfid", "clip", "dctorch", "einops", "jsonmerge",
+                        "kornia", "safetensors", "scipy", "skimage", "torchdiffeq", "torchsde",
+                        "torchvision", "wandb")
+FIT_STEPS = 5  # EDM loss forward + backward steps per timed fit repeat
+TARGETS = {"unguided_over_floor": 3.0, "k_diffusion_over_unguided": 2.0,
+           "guided_over_unguided_over_floor_ratio": 1.1}
 
 
-def matmul_rate(size: int = 2048, repeats: int = 10) -> float:
-    """Measured float32 GEMM rate in FLOP/s (best of ``repeats``)."""
+class _StubFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
+    """Import hook answering the listed (absent) top-level packages with empty stub modules."""
+
+    def __init__(self, names: set[str]):
+        self.names, self.used = names, set()
+
+    def find_spec(self, fullname, path, target=None):
+        if fullname.split(".")[0] in self.names:
+            return importlib.machinery.ModuleSpec(fullname, self)
+        return None
+
+    def create_module(self, spec):
+        class Missing:  # any name read from the stub: a placeholder that fails when used
+            def __init__(self, *args, **kwargs):
+                raise ImportError(f"{spec.name} is a stub: k-diffusion's samplers do not need it")
+
+        def getattr_(attr):
+            if attr.startswith("__"):
+                raise AttributeError(attr)
+            return Missing
+
+        module = types.ModuleType(spec.name)
+        module.__path__ = []
+        module.__getattr__ = getattr_
+        self.used.add(spec.name.split(".")[0])
+        return module
+
+    def exec_module(self, module):
+        pass
+
+
+def import_k_diffusion_sampling():
+    """``(k_diffusion.sampling, note)``, or ``(None, why not)``; leaves no stub behind in ``sys.modules``."""
+    if importlib.util.find_spec("k_diffusion") is None:
+        return None, "k-diffusion is not installed (pip install --no-deps k-diffusion==0.1.1); row skipped"
+    finder = _StubFinder({n for n in K_DIFFUSION_OPTIONAL if importlib.util.find_spec(n) is None})
+    sys.meta_path.insert(0, finder)
+    try:
+        import k_diffusion.sampling as kds
+    except Exception as err:  # an incompatible version: say so and skip the row
+        return None, f"k-diffusion did not import ({err!r}); row skipped"
+    finally:
+        sys.meta_path.remove(finder)
+        for name in [m for m in sys.modules if m.split(".")[0] in finder.names]:
+            del sys.modules[name]
+    version = importlib.metadata.version("k-diffusion")
+    return kds, f"k-diffusion {version}, imported with stubs for {sorted(finder.used)} (never called)"
+
+
+def matmul_rate(size: int = 1024, repeats: int = 3) -> dict:
+    """float32 GEMM rate in FLOP/s, best of ``repeats``, on the wall and the process CPU clocks."""
     a, b = torch.randn(size, size), torch.randn(size, size)
     a @ b
-    best = float("inf")
+    wall = cpu = float("inf")
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         a @ b
-        best = min(best, time.perf_counter() - t)
-    return 2 * size**3 / best
+        wall, cpu = min(wall, time.perf_counter() - t), min(cpu, time.process_time() - c)
+    return {"wall": 2 * size**3 / wall, "cpu": 2 * size**3 / max(cpu, 1e-9)}
 
 
-def best_of(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return min(times)
+def timed(fn, sync) -> dict:
+    t, c = time.perf_counter(), time.process_time()
+    fn()
+    sync()
+    return {"wall": time.perf_counter() - t, "cpu": time.process_time() - c}
 
 
 def main() -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--n", type=int, default=1000, help="trajectories per run")
-    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--horizon", type=int, default=20)
+    p.add_argument("--repeats", type=int, default=7, help="interleaved rounds")
     p.add_argument("--threads", type=int, default=torch.get_num_threads())
+    p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--out", default="benchmarks/results/sampler.json")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
+    device = torch.device(args.device)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    load_before = os.getloadavg()
 
     layout = TrajectoryLayout(n_agents=2, obs_dim=12, action_dim=3, state_dim=17)
-    config = DiffusionConfig(horizon=20, sample_batch_size=args.n)  # paper: width 16, 2 levels, N = 40
-    model = TrajectoryDiffusion(layout, config).eval()
-    # a normaliser fitted on stand-in data (uniform actions, Gaussian observations)
-    fake = torch.randn(20_000, layout.num_channels)
+    config = DiffusionConfig(horizon=args.horizon, sample_batch_size=args.n)  # paper: width 16, 2 levels, N = 40
+    model = TrajectoryDiffusion(layout, config, device=device, seed=0).eval()
+    with torch.no_grad():  # untrained, but the output layer must not be zero
+        gen = torch.Generator().manual_seed(1)
+        for param in model.ema.module.parameters():
+            param.add_(0.05 * torch.randn(param.shape, generator=gen).to(device))
+    fake = torch.randn(20_000, layout.num_channels)  # a normaliser fitted on stand-in data
     fake[:, layout.action_channels] = torch.rand(20_000, 6) * 2 - 1
     fake[:, -1] = 0.0
-    model.normalizer.fit(fake)
-    actor = GRUActor(GRUActorConfig(n_agents=2, obs_dim=12, action_dim=3))
+    model.normalizer.fit(fake.to(device))
+    actor = GRUActor(GRUActorConfig(n_agents=2, obs_dim=12, action_dim=3)).to(device)
     guidance = PolicyGuidance(actor, scale=0.6)
+    kds, kd_note = import_k_diffusion_sampling()
 
     c, h, n = layout.num_channels, config.horizon, args.n
+    s = config.sampler
+    sigmas = karras_sigmas(s.num_steps, s.sigma_min, s.sigma_max, s.rho).to(device)
+    sigmas32 = sigmas.float()  # k-diffusion's schedules are float32 (float64 would promote its state)
+    calls = 2 * s.num_steps - 1
     net = model.ema.module
-    x = torch.randn(n, c, h)
-    sigma = torch.full((n,), 1.0)
-    with torch.no_grad(), FlopCounterMode(display=False) as counter:
-        net(x, sigma)
-    flops_forward = counter.get_total_flops()
-    calls = 2 * config.sampler.num_steps - 1
+    ref = reference_denoiser_like(net).requires_grad_(False)
+    x = torch.randn(n, c, h, device=device)
+    sigma = torch.full((n,), 1.0, device=device)
+    with torch.no_grad():
+        max_diff = float((net(x, sigma) - ref(x, sigma)).abs().max())
+        flops = {}
+        for name, module in (("network", net), ("reference_network", ref)):
+            with FlopCounterMode(display=False) as counter:
+                module(x, sigma)
+            flops[name] = counter.get_total_flops()
+    # training: EDM loss forward + backward on a batch of n windows (no optimiser step)
+    trainee = model.denoiser
+    trainee.load_state_dict(net.state_dict())
+    trainee_ref = reference_denoiser_like(trainee)
+    y = torch.randn(n, c, h, device=device)
 
-    def bare():
-        with torch.no_grad():
-            for i in range(calls):
-                net(x, sigma)
+    def fit_steps(module):
+        def run():
+            g = torch.Generator(device=device).manual_seed(0)
+            for _ in range(FIT_STEPS):
+                module.zero_grad(set_to_none=True)
+                edm_loss(module, y, config.loss, generator=g).backward()
+        return run
+
+    for name, module in (("fit_step", trainee), ("fit_step_reference", trainee_ref)):
+        with FlopCounterMode(display=False) as counter:
+            edm_loss(module, y, config.loss, generator=torch.Generator(device=device).manual_seed(0)).backward()
+        flops[name] = counter.get_total_flops()
+    with FlopCounterMode(display=False) as counter:  # one guided step: actor forward + backward
+        guidance.step_hook(layout, model.normalizer)(x, x, sigma, 0, s.num_steps)
+    flops_guidance_step = counter.get_total_flops()
+    guided_steps = s.num_steps - 1  # the schedule gives the last step no guidance
+
+    def bare(module):
+        def run():
+            with torch.no_grad():
+                for _ in range(calls):
+                    module(x, sigma)
+        return run
 
     def unguided():
         model.sample_channels(n, generator=torch.Generator().manual_seed(0))
@@ -92,59 +235,106 @@ def main() -> dict:
     def guided():
         model.sample_channels(n, guidance=guidance, generator=torch.Generator().manual_seed(0))
 
-    # guidance cost alone: one actor forward + backward through the inverse normaliser per step
-    with FlopCounterMode(display=False) as counter:
-        hook = guidance.step_hook(layout, model.normalizer)
-        hook(x, x, sigma, 0, config.sampler.num_steps)
-    flops_guidance_step = counter.get_total_flops()
+    def k_diffusion():
+        torch.manual_seed(0)  # sample_heun draws its churn noise from the global RNG
+        latents = torch.randn(n, c, h, device=device) * sigmas[0]
+        kds.sample_heun(ref, latents, sigmas32, s_churn=s.S_churn, s_tmin=s.S_min, s_tmax=s.S_max,
+                        s_noise=s.S_noise, disable=True)
 
-    unguided()  # warm-up
-    # interleaved repeats, best of each: slow phases of a shared machine hit all three alike
-    times = {"bare": [], "unguided": [], "guided": []}
+    rows = {"bare": bare(net), "bare_reference": bare(ref), "unguided": unguided, "guided": guided,
+            "fit_steps": fit_steps(trainee), "fit_steps_reference": fit_steps(trainee_ref)}
+    if kds is not None:
+        rows["k_diffusion"] = k_diffusion
+    for fn in rows.values():  # warm-up (allocator, oneDNN primitive caches)
+        fn()
+    times = {k: [] for k in rows}
+    rates = []
     for _ in range(args.repeats):
-        for name, fn in (("bare", bare), ("unguided", unguided), ("guided", guided)):
-            times[name].append(best_of(fn, 1))
-    t_bare, t_unguided, t_guided = (min(times[k]) for k in ("bare", "unguided", "guided"))
-    rate = matmul_rate()
-    floor_unguided = flops_forward * calls / rate
-    floor_guided = (flops_forward * calls + flops_guidance_step * (config.sampler.num_steps - 1)) / rate
+        rates.append(matmul_rate())
+        for name, fn in rows.items():
+            times[name].append(timed(fn, sync))
+    load_after = os.getloadavg()
+
+    # floors from the maths' FLOPs, the reference network's count (the fast network does the same
+    # multiply-adds, plus a 0.4 % matrix-vector product for the LayerNorm variances)
+    f_net = flops["reference_network"]
+    floor_flops = {"unguided": f_net * calls, "guided": f_net * calls + flops_guidance_step * guided_steps}
+    floor_flops["bare"] = floor_flops["bare_reference"] = floor_flops["k_diffusion"] = floor_flops["unguided"]
+    floor_flops["fit_steps"] = floor_flops["fit_steps_reference"] = flops["fit_step_reference"] * FIT_STEPS
+
+    def med(values):
+        return statistics.median(values)
+
+    clocks = ("wall", "cpu")
+    seconds = {k: {cl: med([t[cl] for t in v]) for cl in clocks} for k, v in times.items()}
+    rate = {cl: med([r[cl] for r in rates]) for cl in clocks}
+    over_floor = {  # median over repeats of t_i / floor_i, floor_i from the rate measured before repeat i
+        k: {cl: med([t[cl] * r[cl] / floor_flops[k] for t, r in zip(v, rates)]) for cl in clocks}
+        for k, v in times.items()
+    }
+
+    def per_repeat_ratio(a, b):
+        return {cl: med([ta[cl] / tb[cl] for ta, tb in zip(times[a], times[b])]) for cl in clocks}
+
+    floor_ratio = floor_flops["guided"] / floor_flops["unguided"]
+    ratios = {
+        "unguided_over_floor": over_floor["unguided"],
+        "guided_over_floor": over_floor["guided"],
+        "bare_over_floor": over_floor["bare"],
+        "bare_reference_over_floor": over_floor["bare_reference"],
+        "bare_reference_over_bare": per_repeat_ratio("bare_reference", "bare"),
+        "unguided_over_bare": per_repeat_ratio("unguided", "bare"),
+        "fit_steps_reference_over_fit_steps": per_repeat_ratio("fit_steps_reference", "fit_steps"),
+        "guided_over_unguided": per_repeat_ratio("guided", "unguided"),
+        "floor_guided_over_floor_unguided": floor_ratio,
+        "guided_over_unguided_over_floor_ratio": {
+            cl: v / floor_ratio for cl, v in per_repeat_ratio("guided", "unguided").items()},
+    }
+    if "k_diffusion" in times:
+        ratios["k_diffusion_over_unguided"] = per_repeat_ratio("k_diffusion", "unguided")
+        ratios["k_diffusion_over_floor"] = over_floor["k_diffusion"]
 
     result = {
-        "machine": {"processor": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
-                    "torch": torch.__version__},
-        "shape": {"n": n, "channels": c, "horizon": h, "sampler_steps": config.sampler.num_steps,
-                  "network_calls": calls, "unet_dim": config.unet.dim, "unet_levels": len(config.unet.dim_mults),
-                  "parameters": sum(p.numel() for p in net.parameters())},
-        "flops_per_forward": flops_forward,
+        "date": datetime.datetime.now().isoformat(timespec="seconds"),
+        "machine": {"processor": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
+                    "threads": torch.get_num_threads(), "device": str(device), "torch": torch.__version__,
+                    "cuda_device": torch.cuda.get_device_name() if device.type == "cuda" else None},
+        "notes": {"load": {"getloadavg_before": load_before, "getloadavg_after": load_after},
+                  "k_diffusion": kd_note,
+                  "timing": "rows interleaved per round; a 1024^2 fp32 matmul rate measured before "
+                            "every round at the same thread count; medians over rounds",
+                  "max_abs_diff_network_vs_reference": max_diff},
+        "shape": {"n": n, "channels": c, "horizon": h, "sampler_steps": s.num_steps, "network_calls": calls,
+                  "guided_steps": guided_steps, "unet_dim": config.unet.dim,
+                  "unet_levels": len(config.unet.dim_mults), "parameters": sum(q.numel() for q in net.parameters())},
+        "flops_per_forward": flops["reference_network"],
+        "flops_per_forward_fast_network_counted": flops["network"],
+        "flops_per_fit_step": flops["fit_step_reference"],
+        "flops_per_fit_step_fast_network_counted": flops["fit_step"],
         "flops_guidance_per_step": flops_guidance_step,
         "matmul_flops_per_s": rate,
-        "seconds": {"bare_forwards": t_bare, "unguided": t_unguided, "guided": t_guided},
+        "seconds": seconds,
+        "compute_floor_seconds": {k: {cl: v / rate[cl] for cl in clocks} for k, v in floor_flops.items()},
+        "ratios": ratios,
+        "targets": TARGETS,
         "all_seconds": times,
-        "compute_floor_seconds": {"unguided": floor_unguided, "guided": floor_guided},
-        "ratios": {
-            "sampler_over_bare": t_unguided / t_bare,
-            "guided_over_unguided": t_guided / t_unguided,
-            "unguided_over_floor": t_unguided / floor_unguided,
-        },
-        "targets": {"sampler_over_bare": 1.1, "guided_over_unguided": 1.3, "unguided_over_floor": 5.0},
-        "reference_not_rerun_here": {
-            "note": "figures quoted in the issue for these 2 cores; not re-measured here because "
-                    "k-diffusion and denoising-diffusion-pytorch import torchvision, which does not "
-                    "import beside the torch 2.13 CPU wheel",
-            "lucidrains_ElucidatedDiffusion_Unet1D_dim16_seconds": 24.0,
-            "k_diffusion_sample_heun_width16_seconds": 3.1,
-            "their_compute_floor_seconds": 0.35,
-        },
+        "all_matmul_flops_per_s": rates,
     }
     os.makedirs(os.path.dirname(os.path.abspath(args.out)), exist_ok=True)
     with open(args.out, "w") as f:
         json.dump(result, f, indent=1)
-    print(f"network: {flops_forward / 1e9:.3f} GFLOP per forward on the batch, matmul {rate / 1e9:.0f} GFLOP/s")
-    for k in ("bare_forwards", "unguided", "guided"):
-        floor = floor_guided if k == "guided" else floor_unguided
-        print(f"{k:>14}: {result['seconds'][k]:.3f} s   (compute floor {floor:.3f} s)")
-    for k, v in result["ratios"].items():
-        print(f"{k:>22}: {v:.2f}  (target <= {result['targets'][k]})")
+
+    print(f"{kd_note}\nnetwork: {f_net / 1e9:.3f} GFLOP per forward on the batch; matmul "
+          f"{rate['wall'] / 1e9:.0f} GFLOP/s wall, {rate['cpu'] / 1e9:.0f} cpu ({torch.get_num_threads()} threads); "
+          f"max |D - D_ref| = {max_diff:.2e}")
+    print(f"{'row':>15} {'wall s':>8} {'cpu s':>8} {'wall/floor':>11} {'cpu/floor':>10}")
+    for k in times:
+        print(f"{k:>15} {seconds[k]['wall']:8.3f} {seconds[k]['cpu']:8.3f} {over_floor[k]['wall']:11.2f} "
+              f"{over_floor[k]['cpu']:10.2f}")
+    for k, v in ratios.items():
+        target = f"  (target {'<=' if k != 'k_diffusion_over_unguided' else '>='} {TARGETS[k]})" if k in TARGETS else ""
+        shown = f"wall {v['wall']:.2f}  cpu {v['cpu']:.2f}" if isinstance(v, dict) else f"{v:.2f}"
+        print(f"{k:>40}: {shown}{target}")
     return result
 
 

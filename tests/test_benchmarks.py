@@ -58,3 +58,29 @@ def test_learner_benchmark_quick(tmp_path):
     assert all(t > 0 for t in coda["generation_round_s"]) and coda["ratio_coda_over_none"] > 0
     assert len(r["table"]) == 2 * 2 + 2
     _positive_rates(r)
+
+
+def test_sampler_benchmark_quick(tmp_path):
+    out = tmp_path / "sampler.json"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "benchmarks" / "sampler.py"), "--threads", "1", "--n", "8", "--repeats", "2",
+         "--out", str(out)],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=180,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r = json.loads(out.read_text())
+    rows = {"bare", "bare_reference", "unguided", "guided", "fit_steps", "fit_steps_reference"}
+    assert rows <= set(r["all_seconds"])
+    has_kd = "k_diffusion" in r["all_seconds"]
+    assert has_kd == ("skipped" not in r["notes"]["k_diffusion"])
+    assert has_kd == ("k_diffusion_over_unguided" in r["ratios"])
+    assert len(r["all_matmul_flops_per_s"]) == 2  # one rate before every round
+    for times in r["all_seconds"].values():
+        assert len(times) == 2 and all(t["wall"] > 0 and t["cpu"] >= 0 for t in times)
+    # same maths: the fast network's counted FLOPs are the reference's (+ 0.4 % for its variances,
+    # - its cached weight-only products)
+    assert abs(r["flops_per_forward_fast_network_counted"] / r["flops_per_forward"] - 1) < 0.01
+    assert abs(r["flops_per_fit_step_fast_network_counted"] / r["flops_per_fit_step"] - 1) < 0.01
+    assert r["notes"]["max_abs_diff_network_vs_reference"] < 1e-4
+    assert r["shape"]["network_calls"] == 79 and r["shape"]["channels"] == 49

@@ -38,3 +38,145 @@ def test_temporal_mixing_and_errors():
         net(torch.zeros(1, 3, 7), torch.zeros(1))
     with pytest.raises(ValueError, match="cond_dim=0"):
         net(torch.zeros(1, 3, 8), torch.zeros(1), torch.zeros(1, 2))
+
+
+# ------------------------------------------------------------------ the fast forward vs the reference network
+
+import importlib.util  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+from torchrl_coda.diffusion.precond import EDMPrecond, edm_coefficients  # noqa: E402
+from torchrl_coda.diffusion.unet1d import _upsample_cat  # noqa: E402
+
+_spec = importlib.util.spec_from_file_location(
+    "reference_unet", Path(__file__).resolve().parents[1] / "benchmarks" / "reference_unet.py")
+reference_unet = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(reference_unet)
+
+CASES = [  # (channels, horizon, cond_dim, config)
+    (49, 20, 0, UNet1DConfig()),
+    (49, 21, 0, UNet1DConfig()),
+    (7, 1, 2, UNet1DConfig(dim=32)),
+    (5, 2, 0, UNet1DConfig(dim=8)),
+    (6, 11, 3, UNet1DConfig(dim=8, dim_mults=(1, 2, 3), emb_dim=12)),
+    (4, 9, 0, UNet1DConfig(dim=8, dim_mults=(1,), kernel_size=5)),
+]
+
+
+def _random_pair(channels, horizon, cond_dim, config, seed=0):
+    """A fast ``EDMPrecond(TemporalUNet1D)`` with random (non-zero) weights and the reference
+    denoiser with the same ``state_dict``."""
+    torch.manual_seed(seed)
+    new = EDMPrecond(TemporalUNet1D(channels, horizon, cond_dim, config), 1.7)
+    with torch.no_grad():
+        for p in new.parameters():
+            p.normal_(0.0, 0.3)
+    return new, reference_unet.reference_denoiser_like(new)
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: f"C{c[0]}H{c[1]}y{c[2]}")
+def test_fast_forward_equals_reference_network(case, generator):
+    new, ref = _random_pair(*case)
+    channels, horizon, cond_dim, _ = case
+    b = 6
+    x = torch.randn(b, channels, horizon, generator=generator) * 3
+    sigma = torch.tensor([0.002, 0.05, 0.7, 1.8, 20.0, 80.0])
+    cond = torch.randn(b, cond_dim, generator=generator) if cond_dim else None
+    mask = torch.tensor([True, False] * 3) if cond_dim else None
+    with torch.no_grad():
+        want = ref(x, sigma, cond, mask)
+        got = new(x, sigma, cond, mask)  # the fused preconditioned path
+        assert got.is_contiguous()
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5)
+        # the raw network F alone (EDMPrecond's generic path uses it)
+        _, _, c_in, c_noise = edm_coefficients(sigma, 1.7)
+        torch.testing.assert_close(new.net(c_in.view(-1, 1, 1) * x, c_noise, cond, mask),
+                                   ref.net(c_in.view(-1, 1, 1) * x, c_noise, cond, mask), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("case", CASES[:3] + CASES[4:5], ids=lambda c: f"C{c[0]}H{c[1]}y{c[2]}")
+def test_fast_forward_gradients_equal_reference(case, generator):
+    """Training goes through the same forward: the loss gradients match the reference's."""
+    new, ref = _random_pair(*case)
+    channels, horizon, cond_dim, _ = case
+    x = torch.randn(4, channels, horizon, generator=generator)
+    sigma = torch.tensor([0.1, 0.5, 2.0, 10.0])
+    cond = torch.randn(4, cond_dim, generator=generator) if cond_dim else None
+    grads = []
+    for model in (new, ref):
+        model.zero_grad()
+        xg = x.clone().requires_grad_(True)
+        (model(xg, sigma, cond) - x.flip(0)).square().sum().backward()
+        grads.append([xg.grad] + [p.grad for p in model.parameters()])
+    for g_new, g_ref in zip(*grads):
+        torch.testing.assert_close(g_new, g_ref, rtol=1e-4, atol=1e-4)
+
+
+def test_state_dict_is_the_reference_layout():
+    """Same parameter names and shapes as before the fast forward: old checkpoints load as they are."""
+    new, ref = _random_pair(49, 20, 2, UNet1DConfig())
+    a, b = new.state_dict(), ref.state_dict()
+    assert list(a) == list(b)
+    assert all(a[k].shape == b[k].shape for k in a)
+    fresh = EDMPrecond(TemporalUNet1D(49, 20, 2), 1.0)
+    fresh.load_state_dict(b)  # a reference-era state dict, strict
+    x = torch.randn(3, 49, 20)
+    with torch.no_grad():
+        torch.testing.assert_close(fresh(x, torch.ones(3)), ref(x, torch.ones(3)), rtol=1e-5, atol=1e-5)
+
+
+def test_folded_weight_cache_follows_parameter_updates(generator):
+    """Weight-only tensors are cached without autograd; any in-place change of a parameter
+    (optimiser step, EMA update, load_state_dict) must rebuild them."""
+    new, ref = _random_pair(7, 6, 0, UNet1DConfig(dim=8))
+    x = torch.randn(3, 7, 6, generator=generator)
+    s = torch.ones(3)
+    with torch.no_grad():
+        first = new(x, s)
+        assert torch.equal(new(x, s), first)  # served from the cache
+        for p in new.net.down[0].parameters():
+            p.mul_(1.5)  # in place: bumps the version counter
+        for p in ref.net.down[0].parameters():
+            p.mul_(1.5)
+        torch.testing.assert_close(new(x, s), ref(x, s), rtol=1e-5, atol=1e-5)
+        assert not torch.allclose(new(x, s), first)
+        new.load_state_dict(_random_pair(7, 6, 0, UNet1DConfig(dim=8), seed=1)[0].state_dict())
+        ref.load_state_dict(new.state_dict())
+        torch.testing.assert_close(new(x, s), ref(x, s), rtol=1e-5, atol=1e-5)
+    opt = torch.optim.SGD(new.parameters(), lr=0.1)
+    new(x, s).square().sum().backward()
+    opt.step()
+    ref.load_state_dict(new.state_dict())
+    with torch.no_grad():
+        torch.testing.assert_close(new(x, s), ref(x, s), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("length", [1, 2, 3, 10, 20, 21])
+def test_upsample_cat_is_nearest_upsampling(length):
+    src = (length - 1) // 2 + 1
+    h, skip = torch.randn(2, src, 3), torch.randn(2, length, 4)
+    idx = torch.arange(length) * src // length  # nearest: step t reads floor(t L' / L)
+    torch.testing.assert_close(_upsample_cat(h, skip), torch.cat([h[:, idx], skip], -1), rtol=0, atol=0)
+
+
+def test_cache_under_inference_mode_and_input_gradients_of_frozen_weights(generator):
+    """A frozen (EMA-like) network serves its cache in inference mode and under autograd w.r.t.
+    the input, with the reference's input gradient."""
+    new, ref = _random_pair(5, 7, 0, UNet1DConfig(dim=8))
+    new.requires_grad_(False)
+    ref.requires_grad_(False)
+    x = torch.randn(2, 5, 7, generator=generator)
+    s = torch.tensor([0.5, 3.0])
+    with torch.inference_mode():
+        a = new(x, s)  # builds nothing persistent in inference mode
+    with torch.no_grad():
+        b = new(x, s)  # builds the cache
+    with torch.inference_mode():
+        c = new(x, s)  # reads it
+    assert torch.equal(a, b) and torch.equal(b, c)
+    grads = []
+    for model in (new, ref):
+        xg = x.clone().requires_grad_(True)
+        model(xg, s).square().sum().backward()
+        grads.append(xg.grad)
+    torch.testing.assert_close(grads[0], grads[1], rtol=1e-4, atol=1e-4)

@@ -36,6 +36,11 @@ def edm_loss_weight(sigma: torch.Tensor, sigma_data: float | torch.Tensor) -> to
 class EDMPrecond(nn.Module):
     """Denoiser ``D(x; sigma) = c_skip x + c_out F(c_in x; c_noise, cond)``.
 
+    A network that offers ``net.preconditioned(x, c_skip, c_out, c_in, c_noise, cond, cond_mask)``
+    (as :class:`~torchrl_coda.diffusion.unet1d.TemporalUNet1D` does) computes the same ``D`` with
+    the per-sample scalings folded into its first and last layers; any other network is called
+    as ``F`` and scaled here.
+
     Args:
         net: the raw network ``F(x [B, C, H], c_noise [B], cond [B, Y] | None, cond_mask [B] | None)
             -> [B, C, H]``.
@@ -72,6 +77,9 @@ class EDMPrecond(nn.Module):
         sigma = torch.as_tensor(sigma, dtype=x.dtype, device=x.device).reshape(-1)
         sigma = sigma.expand(x.shape[0])
         c_skip, c_out, c_in, c_noise = edm_coefficients(sigma, self.sigma_data)
+        fused = getattr(self.net, "preconditioned", None)
+        if fused is not None:
+            return fused(x, c_skip, c_out, c_in, c_noise, cond, cond_mask)
         view = (-1, 1, 1)
         f = self.net(c_in.view(view) * x, c_noise, cond, cond_mask)
         return c_skip.view(view) * x + c_out.view(view) * f
