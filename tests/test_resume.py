@@ -87,9 +87,13 @@ def test_keyboard_interrupt_in_callback_saves_and_resumes_bitwise(tmp_path, cond
     assert torch.equal(s(resumed), s(ref))
 
 
-def test_sigint_is_deferred_to_a_step_boundary_saved_and_reraised(tmp_path):
+def test_sigint_is_deferred_to_a_step_boundary_saved_and_reraised(tmp_path, request):
     path = tmp_path / "ckpt.pt"
     model = build()
+    # a shell starts background jobs with SIGINT ignored (and an ignored signal stays ignored, see
+    # below): give this test Python's own handler so it runs the same in a background job
+    outer = signal.signal(signal.SIGINT, signal.default_int_handler)
+    request.addfinalizer(lambda: signal.signal(signal.SIGINT, outer))
     before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
 
     def interrupt_at_12(step, loss):
