@@ -52,7 +52,7 @@ def test_cli_takes_the_refresh_settings():
 
 @pytest.fixture(scope="module")
 def figure_run(tmp_path_factory):
-    """The figure run at 2 seeds (the README's full run uses 3): about 2/3 of its cost."""
+    """The figure run at 2 seeds (the README's full run uses 5): about 2/5 of its learner cost."""
     ex = load_example()
     out = tmp_path_factory.mktemp("poly")
     ex.main(ex.Config(seeds=2, out=str(out)))
