@@ -83,11 +83,17 @@ class Config:
 
 
 def random_rollouts(episodes: int, length: int, seed: int) -> TensorDict:
-    """Flat ``[episodes * length]`` transitions of uniform random joint actions (with ``"episode"`` ids)."""
+    """Flat ``[episodes * length]`` transitions of uniform random joint actions (with ``"episode"`` ids).
+
+    Only the keys of the data layout are kept (a vault's fields): the env's per-step diagnostics
+    (``("agent", "info", ...)``, ``("agent", "episode_reward")``) are dropped, since the diffusion model
+    does not generate them and CODA's synthetic rows could not fill them.
+    """
     env = make_mamujoco_env(seed=seed, max_steps=length)
     parts = []
+    extras = [(*pre, "agent", k) for pre in ((), ("next",)) for k in ("info", "episode_reward")]
     for k in range(episodes):
-        ro = env.rollout(length, break_when_any_done=True)
+        ro = env.rollout(length, break_when_any_done=True).exclude(*extras)
         ro.set("episode", torch.full((ro.shape[0],), k))
         parts.append(ro)
     env.close()

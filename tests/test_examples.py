@@ -10,11 +10,18 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
-def test_torchrl_dropin_quick(tmp_path):
+import pytest  # noqa: E402
+
+
+@pytest.mark.parametrize("data", ["default", "random_rollouts"])
+def test_torchrl_dropin_quick(tmp_path, data):
+    """The drop-in example on its default data (the shared vault when present) and on its fallback
+    (random rollouts of the real env, what a machine without ../shared gets)."""
     out = tmp_path / "dropin.json"
     env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    extra = ["--vault", str(tmp_path / "absent.vlt")] if data == "random_rollouts" else []
     proc = subprocess.run(
-        [sys.executable, str(REPO / "examples" / "torchrl_dropin.py"), "--quick", "--out", str(out)],
+        [sys.executable, str(REPO / "examples" / "torchrl_dropin.py"), "--quick", "--out", str(out), *extra],
         cwd=REPO, env=env, capture_output=True, text=True, timeout=120,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -26,6 +33,8 @@ def test_torchrl_dropin_quick(tmp_path):
     assert result["synthetic_fraction_mean"] == result["config"]["ratio"]  # round(ratio * B) windows
     assert result["timings_s"]["train"] > 0 and result["timings_s"]["updates_per_s"] > 0
     assert "eval_return_mean" not in result  # --quick skips the evaluation
+    if data == "random_rollouts":
+        assert result["dataset"].startswith("random rollouts")
 
 
 def test_mamujoco_steering_quick(tmp_path):
@@ -47,8 +56,6 @@ def test_mamujoco_steering_quick(tmp_path):
 
 def test_distributed_diffusion_two_processes(tmp_path):
     """examples/distributed_diffusion.py under torchrun (2 gloo processes), on random-rollout data."""
-    import pytest
-
     pytest.importorskip("gymnasium_robotics")
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     out = tmp_path / "dd"
