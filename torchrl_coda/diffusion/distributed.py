@@ -331,7 +331,7 @@ def fit_distributed(
             multiple of ``num_shards``, ranks at different steps, a checkpoint of another
             shard count, or the errors of :meth:`TrajectoryDiffusion.fit`.
     """
-    from torchrl_coda.diffusion.model import DEFAULT_FIT_STEPS, _require_model_checkpoint
+    from torchrl_coda.diffusion.model import _require_model_checkpoint
 
     config = config or DistributedConfig()
     rank, size, num_shards, mine = _local_shards(config.num_shards, group)
@@ -355,24 +355,9 @@ def fit_distributed(
             g.set_state(shards["generators"][s].clone())  # a view at an offset would crash set_state
         model._distributed_streams = (int(shards["seed"]), num_shards, tuple(mine),
                                       str(config.generator_device), gens)
-        if steps is None:
-            if state.get("fit_target") is None:
-                raise ValueError(f"checkpoint {os.fspath(resume_from)!r} does not record how many steps "
-                                 "its fit had left; pass steps=")
-            steps = max(int(state["fit_target"]) - model.step, 0)
-    if steps is None:
-        steps = DEFAULT_FIT_STEPS
-    if steps < 0:
-        raise ValueError(f"fit steps must be >= 0, got {steps}")
-    if checkpoint_every < 1:
-        raise ValueError(f"checkpoint_every must be >= 1, got {checkpoint_every}")
-    if data is not None:
-        model.prepare_data(data)
-    if model._data is None:
-        raise ValueError("fit_distributed() needs data the first time it is called (and after load())")
-    if (model.config.cond_dim > 0) != (condition is not None):
-        raise ValueError("a conditional model (cond_dim > 0) needs condition=..., an unconditional one "
-                         f"takes none (cond_dim = {model.config.cond_dim})")
+    else:
+        state = None
+    steps = model._fit_arguments(data, steps, condition, checkpoint_every, state, resume_from)
     if process_group_initialized():
         _sync_start(model, config, group)
 

@@ -301,28 +301,9 @@ class TrajectoryDiffusion(torch.nn.Module):
             _require_model_checkpoint(state, resume_from)
             self.load_state(state)
             generator = _restore_generator(state, generator)
-            if steps is None:
-                if state.get("fit_target") is None:
-                    raise ValueError(
-                        f"checkpoint {os.fspath(resume_from)!r} does not record how many steps "
-                        "its fit had left; pass steps="
-                    )
-                steps = max(int(state["fit_target"]) - self.step, 0)
-        if steps is None:
-            steps = DEFAULT_FIT_STEPS
-        if steps < 0:
-            raise ValueError(f"fit steps must be >= 0, got {steps}")
-        if checkpoint_every < 1:
-            raise ValueError(f"checkpoint_every must be >= 1, got {checkpoint_every}")
-        if data is not None:
-            self.prepare_data(data)
-        if self._data is None:
-            raise ValueError("fit() needs data the first time it is called (and after load())")
-        if (self.config.cond_dim > 0) != (condition is not None):
-            raise ValueError(
-                "a conditional model (cond_dim > 0) needs condition=..., an unconditional one "
-                f"takes none (cond_dim = {self.config.cond_dim})"
-            )
+        else:
+            state = None
+        steps = self._fit_arguments(data, steps, condition, checkpoint_every, state, resume_from)
         if generator is None:
             generator = self.generator
         self.generator = generator
@@ -359,6 +340,36 @@ class TrajectoryDiffusion(torch.nn.Module):
         if pending:  # saved at a step boundary: now let the previous handler act
             signal.raise_signal(pending[0])
         return losses
+
+    def _fit_arguments(self, data, steps: int | None, condition: Condition | None, checkpoint_every: int,
+                       state: dict | None = None, resume_from=None) -> int:
+        """The checks shared by :meth:`fit` and ``fit_distributed``; prepares ``data``; returns the steps to run.
+
+        ``state`` is the checkpoint resumed from (``steps=None`` then means the steps its fit had left).
+        """
+        if state is not None and steps is None:
+            if state.get("fit_target") is None:
+                raise ValueError(
+                    f"checkpoint {os.fspath(resume_from)!r} does not record how many steps "
+                    "its fit had left; pass steps="
+                )
+            steps = max(int(state["fit_target"]) - self.step, 0)
+        if steps is None:
+            steps = DEFAULT_FIT_STEPS
+        if steps < 0:
+            raise ValueError(f"fit steps must be >= 0, got {steps}")
+        if checkpoint_every < 1:
+            raise ValueError(f"checkpoint_every must be >= 1, got {checkpoint_every}")
+        if data is not None:
+            self.prepare_data(data)
+        if self._data is None:
+            raise ValueError("fit() needs data the first time it is called (and after load())")
+        if (self.config.cond_dim > 0) != (condition is not None):
+            raise ValueError(
+                "a conditional model (cond_dim > 0) needs condition=..., an unconditional one "
+                f"takes none (cond_dim = {self.config.cond_dim})"
+            )
+        return steps
 
     def _draw_batch(self, condition: Condition | None, generator: torch.Generator | None,
                     batch_size: int | None = None):
