@@ -23,6 +23,17 @@ times, in one process, with the rows' repeats interleaved (one round = every row
                          ``n`` windows (the paper's training batch is 1000), fast and reference
                          network (no optimiser step: the network's share of a fit step).
 
+With ``--shards S > 1`` (default: ``--threads``), also the same work split into ``S`` shards
+(:mod:`torchrl_coda.diffusion.distributed`) that run side by side on ``S`` threads of one intra-op
+thread each (``DistributedConfig(num_shards=S, shard_threads=S)``), against the ``T`` intra-op
+threads of the rows above (compare at ``S = T``):
+
+* ``unguided_shards`` / ``guided_shards`` - ``sample_channels_distributed`` of the ``n``
+                         trajectories, unguided and guided;
+* ``fit_shards_loop`` / ``fit_shards_threads`` - 5 steps of ``TrajectoryDiffusion.fit`` (Adam
+                         and EMA included) on a global batch of ``n`` windows in ``T`` shards,
+                         the shards one after the other at ``T`` intra-op threads, then on threads.
+
 Floors. ``torch.utils.flop_counter.FlopCounterMode`` counts the network's FLOPs per forward on the
 reference network (the maths: the fast network does the same multiply-adds, and its count reads
 0.4 % more, a matrix-vector product for its LayerNorm variances, less the weight-only products it
@@ -72,6 +83,7 @@ sys.path.insert(0, str(HERE))
 from reference_unet import reference_denoiser_like  # noqa: E402
 
 from torchrl_coda import DiffusionConfig, PolicyGuidance, TrajectoryDiffusion, TrajectoryLayout  # noqa: E402
+from torchrl_coda.diffusion.distributed import DistributedConfig, sample_channels_distributed  # noqa: E402
 from torchrl_coda.diffusion.loss import edm_loss  # noqa: E402
 from torchrl_coda.diffusion.schedule import karras_sigmas  # noqa: E402
 from torchrl_coda.modules import GRUActor, GRUActorConfig  # noqa: E402
@@ -82,7 +94,8 @@ K_DIFFUSION_OPTIONAL = ("accelerate", "clean_fid", "cleanfid", "clip", "dctorch"
                         "torchvision", "wandb")
 FIT_STEPS = 5  # EDM loss forward + backward steps per timed fit repeat
 TARGETS = {"unguided_over_floor": 3.0, "k_diffusion_over_unguided": 2.0,
-           "guided_over_unguided_over_floor_ratio": 1.1}
+           "guided_over_unguided_over_floor_ratio": 1.1, "unguided_shards_over_floor": 3.0,
+           "k_diffusion_over_unguided_shards": 2.0}
 
 
 class _StubFinder(importlib.abc.MetaPathFinder, importlib.abc.Loader):
@@ -159,6 +172,8 @@ def main() -> dict:
     p.add_argument("--horizon", type=int, default=20)
     p.add_argument("--repeats", type=int, default=7, help="interleaved rounds")
     p.add_argument("--threads", type=int, default=torch.get_num_threads())
+    p.add_argument("--shards", type=int, default=None,
+                   help="shards on threads for the *_shards rows (default: --threads; 1: no such rows)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--out", default="benchmarks/results/sampler.json")
     args = p.parse_args()
@@ -245,6 +260,21 @@ def main() -> dict:
             "fit_steps": fit_steps(trainee), "fit_steps_reference": fit_steps(trainee_ref)}
     if kds is not None:
         rows["k_diffusion"] = k_diffusion
+    shards = args.shards or torch.get_num_threads()
+    if shards > 1 and device.type == "cpu":  # the same work as S shards on S threads of one intra-op thread
+        on_threads = DistributedConfig(seed=0, num_shards=shards, shard_threads=shards)
+        in_a_loop = DistributedConfig(seed=0, num_shards=shards)
+        rows["unguided_shards"] = lambda: sample_channels_distributed(model, n, seed=0, config=on_threads)
+        rows["guided_shards"] = lambda: sample_channels_distributed(model, n, seed=0, config=on_threads,
+                                                                    guidance=guidance)
+        fitter = TrajectoryDiffusion(layout, DiffusionConfig(horizon=args.horizon, batch_size=n - n % shards),
+                                     device=device, seed=0)
+        fitter.denoiser.load_state_dict(trainee.state_dict())
+        fitter.normalizer.load_state_dict(model.normalizer.state_dict())
+        with torch.no_grad():  # windows in the data's units (actions in bounds) to fit on
+            fitter.prepare_data(layout.from_channels(model.sample_channels(2 * n, generator=torch.Generator().manual_seed(2))))
+        rows["fit_shards_loop"] = lambda: fitter.fit(steps=FIT_STEPS, distributed=in_a_loop, progress=False)
+        rows["fit_shards_threads"] = lambda: fitter.fit(steps=FIT_STEPS, distributed=on_threads, progress=False)
     for fn in rows.values():  # warm-up (allocator, oneDNN primitive caches)
         fn()
     times = {k: [] for k in rows}
@@ -261,6 +291,8 @@ def main() -> dict:
     floor_flops = {"unguided": f_net * calls, "guided": f_net * calls + flops_guidance_step * guided_steps}
     floor_flops["bare"] = floor_flops["bare_reference"] = floor_flops["k_diffusion"] = floor_flops["unguided"]
     floor_flops["fit_steps"] = floor_flops["fit_steps_reference"] = flops["fit_step_reference"] * FIT_STEPS
+    floor_flops["unguided_shards"], floor_flops["guided_shards"] = floor_flops["unguided"], floor_flops["guided"]
+    floor_flops["fit_shards_loop"] = floor_flops["fit_shards_threads"] = floor_flops["fit_steps"]  # + Adam, EMA
 
     def med(values):
         return statistics.median(values)
@@ -293,6 +325,16 @@ def main() -> dict:
     if "k_diffusion" in times:
         ratios["k_diffusion_over_unguided"] = per_repeat_ratio("k_diffusion", "unguided")
         ratios["k_diffusion_over_floor"] = over_floor["k_diffusion"]
+    if "unguided_shards" in times:
+        ratios["unguided_shards_over_floor"] = over_floor["unguided_shards"]
+        ratios["guided_shards_over_floor"] = over_floor["guided_shards"]
+        ratios["unguided_over_unguided_shards"] = per_repeat_ratio("unguided", "unguided_shards")
+        ratios["guided_over_guided_shards"] = per_repeat_ratio("guided", "guided_shards")
+        ratios["fit_shards_loop_over_fit_shards_threads"] = per_repeat_ratio("fit_shards_loop", "fit_shards_threads")
+        ratios["guided_shards_over_unguided_shards_over_floor_ratio"] = {
+            cl: v / floor_ratio for cl, v in per_repeat_ratio("guided_shards", "unguided_shards").items()}
+        if "k_diffusion" in times:
+            ratios["k_diffusion_over_unguided_shards"] = per_repeat_ratio("k_diffusion", "unguided_shards")
 
     result = {
         "date": datetime.datetime.now().isoformat(timespec="seconds"),
@@ -305,7 +347,8 @@ def main() -> dict:
                             "every round at the same thread count; medians over rounds",
                   "max_abs_diff_network_vs_reference": max_diff},
         "shape": {"n": n, "channels": c, "horizon": h, "sampler_steps": s.num_steps, "network_calls": calls,
-                  "guided_steps": guided_steps, "unet_dim": config.unet.dim,
+                  "guided_steps": guided_steps, "shards_on_threads": shards if "unguided_shards" in times else None,
+                  "unet_dim": config.unet.dim,
                   "unet_levels": len(config.unet.dim_mults), "parameters": sum(q.numel() for q in net.parameters())},
         "flops_per_forward": flops["reference_network"],
         "flops_per_forward_fast_network_counted": flops["network"],
@@ -332,7 +375,7 @@ def main() -> dict:
         print(f"{k:>15} {seconds[k]['wall']:8.3f} {seconds[k]['cpu']:8.3f} {over_floor[k]['wall']:11.2f} "
               f"{over_floor[k]['cpu']:10.2f}")
     for k, v in ratios.items():
-        target = f"  (target {'<=' if k != 'k_diffusion_over_unguided' else '>='} {TARGETS[k]})" if k in TARGETS else ""
+        target = f"  (target {'>=' if k.startswith('k_diffusion_over') else '<='} {TARGETS[k]})" if k in TARGETS else ""
         shown = f"wall {v['wall']:.2f}  cpu {v['cpu']:.2f}" if isinstance(v, dict) else f"{v:.2f}"
         print(f"{k:>40}: {shown}{target}")
     return result

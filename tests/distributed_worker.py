@@ -73,6 +73,14 @@ def main() -> None:
     result["unguided"] = sample_channels_distributed(model, GEN_N, seed=GEN_SEED)
     result["guided"] = sample_channels_distributed(model, GEN_N, seed=GEN_SEED, guidance=guidance)
     if args.mode == "all":
+        # 4 shards, each rank its 2 on 2 threads; and a threaded fit, which DDP does not allow
+        result["guided_threads"] = sample_channels_distributed(
+            model, GEN_N, seed=GEN_SEED, guidance=guidance, config=DistributedConfig(num_shards=4, shard_threads=2))
+        try:
+            build_model().fit(steps=1, distributed=DistributedConfig(num_shards=4, shard_threads=2), progress=False)
+            result["threaded_fit_error"] = None
+        except ValueError as err:
+            result["threaded_fit_error"] = str(err)
         source = SyntheticSource(model, guidance=guidance,
                                  config=SyntheticConfig(num_trajectories=GEN_N, distributed=True),
                                  generator=torch.Generator().manual_seed(SOURCE_SEED + rank))

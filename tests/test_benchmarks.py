@@ -63,15 +63,18 @@ def test_learner_benchmark_quick(tmp_path):
 def test_sampler_benchmark_quick(tmp_path):
     out = tmp_path / "sampler.json"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run(
-        [sys.executable, str(REPO / "benchmarks" / "sampler.py"), "--threads", "1", "--n", "8", "--repeats", "2",
+    proc = subprocess.run(  # --shards 2: the rows of 2 shards on 2 threads are timed too
+        [sys.executable, str(REPO / "benchmarks" / "sampler.py"), "--threads", "1", "--shards", "2", "--n", "8",
+         "--repeats", "2",
          "--out", str(out)],
         cwd=REPO, env=env, capture_output=True, text=True, timeout=180,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     r = json.loads(out.read_text())
-    rows = {"bare", "bare_reference", "unguided", "guided", "fit_steps", "fit_steps_reference"}
-    assert rows <= set(r["all_seconds"])
+    rows = {"bare", "bare_reference", "unguided", "guided", "fit_steps", "fit_steps_reference",
+            "unguided_shards", "guided_shards", "fit_shards_loop", "fit_shards_threads"}
+    assert rows <= set(r["all_seconds"]) and r["shape"]["shards_on_threads"] == 2
+    assert {"unguided_shards_over_floor", "unguided_over_unguided_shards"} <= set(r["ratios"])
     has_kd = "k_diffusion" in r["all_seconds"]
     assert has_kd == ("skipped" not in r["notes"]["k_diffusion"])
     assert has_kd == ("k_diffusion_over_unguided" in r["ratios"])

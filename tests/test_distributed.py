@@ -29,12 +29,15 @@ from torchrl_coda.diffusion.distributed import (
     DistributedConfig,
     broadcast_seed,
     fit_distributed,
+    map_shards,
+    one_intra_op_thread,
     sample_channels_distributed,
     sample_distributed,
     shard_generator,
     shard_seed,
     shard_sizes,
 )
+from torchrl_coda.diffusion.guidance import PolicyGuidance
 from torchrl_coda.diffusion.model import TrajectoryDiffusion
 
 TESTS = Path(__file__).resolve().parent
@@ -139,6 +142,17 @@ def test_sharded_generation_is_deterministic_gathered_and_differs_across_ranks(r
         assert not torch.allclose(a0["guided"], a0["unguided"], atol=1e-3)  # guidance acted
 
 
+def test_threads_shard_each_ranks_share_and_a_threaded_fit_needs_no_ddp(runs):
+    r0, r1 = runs["first"]
+    assert torch.equal(r0["guided_threads"], r1["guided_threads"])
+    model = TrajectoryDiffusion.load(runs["checkpoint"])
+    here = sample_channels_distributed(model, worker.GEN_N, seed=worker.GEN_SEED, guidance=_guidance(),
+                                       config=DistributedConfig(num_shards=4))  # the 4 shards in a loop
+    torch.testing.assert_close(here, r0["guided_threads"], rtol=RTOL, atol=ATOL)
+    for r in (r0, r1):
+        assert "fits without DistributedDataParallel" in r["threaded_fit_error"]
+
+
 def _guidance():
     from torchrl_coda import PolicyGuidance
 
@@ -230,6 +244,60 @@ def test_shards_split_evenly_with_unrelated_seeds():
     assert torch.equal(x3[:2], m.sample_channels(2, generator=shard_generator(2, 0)))
     assert torch.equal(x3[4:], m.sample_channels(1, generator=shard_generator(2, 2)))
     assert not torch.equal(sample_channels_distributed(m, 5, seed=2), sample_channels_distributed(m, 5, seed=3))
+
+
+# ---------------------------------------------------------------- one process, shards on threads
+
+THREADED = DistributedConfig(seed=5, num_shards=2, shard_threads=2)
+
+
+def test_shards_on_threads_fit_as_the_shard_loop():
+    """Two shards on two threads (one intra-op thread each) fit exactly as the loop over them."""
+    loop, threaded = worker.build_model(), worker.build_model()
+    with one_intra_op_thread():  # the loop at the threads' own intra-op count: then bit-equal
+        la = loop.fit(steps=3, distributed=DistributedConfig(seed=5, num_shards=2), progress=False)
+        lb = threaded.fit(steps=3, distributed=THREADED, progress=False)
+    assert la == lb and len(la) == 3
+    _assert_states_equal(loop.state_dict(), threaded.state_dict())
+    # not vacuous: another shard seed fits differently
+    other = worker.build_model()
+    assert other.fit(steps=3, distributed=DistributedConfig(seed=6, num_shards=2, shard_threads=2),
+                     progress=False) != la
+
+
+@pytest.mark.parametrize("kind", ["unguided", "guided"])
+def test_shards_on_threads_sample_as_the_shard_loop(kind):
+    m = worker.build_model()
+    kw = {"guidance": PolicyGuidance(worker.build_actor(), scale=0.5)} if kind == "guided" else {}
+    before = torch.get_num_threads()
+    with one_intra_op_thread():
+        loop = sample_channels_distributed(m, 9, seed=3, config=DistributedConfig(num_shards=2), **kw)
+    threaded = sample_channels_distributed(m, 9, seed=3, config=DistributedConfig(num_shards=2, shard_threads=2), **kw)
+    assert torch.get_num_threads() == before  # the intra-op count is restored
+    assert threaded.shape == (9, m.layout.num_channels, m.config.horizon)
+    assert torch.equal(threaded, loop)
+    assert torch.equal(threaded[5:], m.sample_channels(4, generator=shard_generator(3, 1), **kw))  # shard 1
+
+
+def test_synthetic_source_shards_rounds_on_threads_without_a_process_group():
+    m = worker.build_model()
+    source = SyntheticSource(m, config=SyntheticConfig(num_trajectories=7, distributed=THREADED),
+                             generator=torch.Generator().manual_seed(1))
+    assert source.sharded  # no process group: the threads shard the round
+    windows = source.generate_windows()
+    seed = broadcast_seed(torch.Generator().manual_seed(1))  # the round's seed: the source's first draw
+    with one_intra_op_thread():
+        expected = sample_distributed(m, 7, seed=seed, config=DistributedConfig(num_shards=2))
+    for k in expected.keys(True, True):
+        assert torch.equal(windows[k], expected[k]), k
+
+
+def test_map_shards_keeps_order_and_refuses_threads_off_the_cpu():
+    assert map_shards(lambda s: s * s, range(5), threads=3) == [0, 1, 4, 9, 16]
+    with pytest.raises(ValueError, match="shard_threads > 1 runs shards on CPU threads"):
+        map_shards(lambda s: s, range(2), threads=2, device="cuda")
+    with pytest.raises(ValueError, match="shard_threads must be >= 1"):
+        DistributedConfig(shard_threads=0)
 
 
 def test_bad_distributed_arguments_raise(tmp_path):

@@ -178,7 +178,9 @@ class CODACollector(BaseCollector):
         distributed: inside a ``torch.distributed`` job, generate each batch sharded across the
             ranks and gathered on every rank (``True`` or a ``DistributedConfig``;
             :class:`~torchrl_coda.replay.synthetic.SyntheticConfig`); every rank must iterate
-            the collector in step.
+            the collector in step. On one machine,
+            ``DistributedConfig(num_shards=2, shard_threads=2)`` generates each batch as two
+            shards on two threads of this process (no process group needed).
 
     Attributes:
         num_refreshes: batches generated so far.

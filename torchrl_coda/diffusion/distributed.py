@@ -61,6 +61,7 @@ import hashlib
 import inspect
 import os
 import signal
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable
 
@@ -80,6 +81,8 @@ __all__ = [
     "broadcast_seed",
     "process_group_initialized",
     "fit_distributed",
+    "map_shards",
+    "one_intra_op_thread",
     "sample_channels_distributed",
     "sample_distributed",
     "shard_generator",
@@ -104,6 +107,11 @@ class DistributedConfig:
             device; ``"cuda"``: drawn on the GPU, faster for large batches, another stream).
         broadcast_state: before the fit, copy rank 0's weights, EMA and normaliser to all ranks.
         find_unused_parameters: passed to ``DistributedDataParallel``.
+        shard_threads: run this process's shards concurrently on up to this many threads, each
+            with one intra-op thread (CPU models; see :func:`map_shards`). The result does not
+            depend on it. With no process group and ``shard_threads > 1``, a
+            :class:`~torchrl_coda.replay.synthetic.SyntheticSource` given this config shards its
+            rounds in this process. A fit with it needs no process group or a world of one.
     """
 
     seed: int = 0
@@ -111,10 +119,13 @@ class DistributedConfig:
     generator_device: str = "cpu"
     broadcast_state: bool = True
     find_unused_parameters: bool = False
+    shard_threads: int = 1
 
     def __post_init__(self):
         if self.num_shards is not None and int(self.num_shards) < 1:
             raise ValueError(f"DistributedConfig.num_shards must be >= 1 or None, got {self.num_shards}")
+        if int(self.shard_threads) < 1:
+            raise ValueError(f"DistributedConfig.shard_threads must be >= 1, got {self.shard_threads}")
 
 
 # ------------------------------------------------------------------------ process group
@@ -209,6 +220,51 @@ def shard_sizes(n: int, num_shards: int) -> list[int]:
     """``n`` items over ``num_shards`` shards: ``n // S`` each, one more for the first ``n % S``."""
     q, r = divmod(int(n), int(num_shards))
     return [q + (s < r) for s in range(int(num_shards))]
+
+
+@contextlib.contextmanager
+def one_intra_op_thread():
+    """PyTorch's intra-op thread count set to 1 for the block, then restored.
+
+    A thread started inside the block takes one intra-op thread for its whole life (PyTorch
+    initialises a thread's OpenMP team size on its first parallel op, from the global count).
+    """
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _check_threads_device(threads: int, device) -> None:
+    if threads > 1 and torch.device(device).type != "cpu":
+        raise ValueError(f"shard_threads > 1 runs shards on CPU threads; this model is on {device}: "
+                         "run one process per device with torchrun instead")
+
+
+def map_shards(fn: Callable, shards, threads: int = 1, device: torch.device | str = "cpu") -> list:
+    """``[fn(s) for s in shards]``, the shards run concurrently on up to ``threads`` threads.
+
+    Each thread has one intra-op thread (:func:`one_intra_op_thread`), so ``W`` shards on ``W``
+    cores run side by side instead of splitting every small op ``W`` ways: with the paper's
+    width-16 U-Net on 2 idle cores, two shards on two threads sample 1.08x and fit 1.14x faster
+    than the same work on two intra-op threads (``benchmarks/sampler.py --threads 2``, 1000
+    trajectories / windows). PyTorch releases the GIL inside its ops, and
+    each shard is the same computation with its own generator as when run alone with one
+    intra-op thread, so the results are bit-equal to the loop (``tests/test_distributed.py``).
+    Grad mode is per thread: ``fn`` sets its own (a new thread starts with grad enabled).
+
+    Raises:
+        ValueError: ``threads > 1`` on a non-CPU device (one process per GPU instead: torchrun).
+    """
+    shards = list(shards)
+    threads = min(int(threads), len(shards))
+    if threads <= 1:
+        return [fn(s) for s in shards]
+    _check_threads_device(threads, device)
+    with one_intra_op_thread(), ThreadPoolExecutor(threads, thread_name_prefix="torchrl_coda-shard") as pool:
+        return list(pool.map(fn, shards))
 
 
 def _local_shards(num_shards: int | None, group=None) -> tuple[int, int, int, range]:
@@ -376,6 +432,19 @@ def fit_distributed(
             find_unused_parameters=config.find_unused_parameters, process_group=group, **no_buffer_sync)
         forward = _Denoiser(model.denoiser, ddp)
     b, k = batch // num_shards, len(gens)
+    threads = min(int(config.shard_threads), k)
+    if threads > 1 and ddp is not None:
+        raise ValueError("DistributedConfig.shard_threads > 1 fits without DistributedDataParallel: use it "
+                         "with no process group (or a world of one), or one thread per rank")
+    params = [p for p in model.denoiser.parameters() if p.requires_grad]
+
+    def shard_gradients(j: int) -> tuple[float, tuple]:
+        """Shard ``j``'s loss ``L_j`` and the gradients of ``L_j / k`` (on its own thread)."""
+        x, cond, mask = model._draw_batch(condition, gens[j], b)
+        loss = edm_loss(forward, x, model.config.loss, cond=cond, cond_mask=mask, generator=gens[j])
+        return float(loss.detach()), torch.autograd.grad(loss / k, params, allow_unused=True)
+
+    _check_threads_device(threads, model.device)
     model._fit_target = model.step + steps
     losses: list[float] = []
     pending: list[int] = []
@@ -387,7 +456,14 @@ def fit_distributed(
         for _ in bar:
             model.optimizer.zero_grad(set_to_none=True)
             local = 0.0
-            for j, g in enumerate(gens):
+            if threads > 1:  # the shards side by side; their gradients summed in shard order, as
+                # the loop's backward passes accumulate them (bit-equal to it at one intra-op thread)
+                results = map_shards(shard_gradients, range(k), threads, model.device)
+                for i, p in enumerate(params):
+                    parts = [r[1][i] for r in results if r[1][i] is not None]
+                    p.grad = None if not parts else parts[0] if len(parts) == 1 else sum(parts[1:], parts[0])
+                local = sum((r[0] for r in results), 0.0)
+            for j, g in enumerate(gens if threads == 1 else ()):
                 x, cond, mask = model._draw_batch(condition, g, b)
                 sync = ddp is None or j == k - 1
                 with contextlib.nullcontext() if sync else ddp.no_sync():
@@ -448,7 +524,8 @@ def sample_channels_distributed(
         model: the trained model (the same weights on every rank).
         n: total number of trajectories.
         seed: base seed of the shard streams (the same on every rank).
-        config: ``num_shards`` and ``generator_device`` (``seed`` there is the fit's and unused).
+        config: ``num_shards``, ``generator_device`` and ``shard_threads`` (``seed`` there is the
+            fit's and unused).
         group: the process group (default: the whole world).
         **kwargs: ``guidance``, ``cond`` (``[Y]`` or ``[n, Y]``, split with the shards),
             ``cfg_scale``, ``use_ema``, ``normalized`` of :meth:`sample_channels`.
@@ -468,13 +545,13 @@ def sample_channels_distributed(
         if cond.ndim == 2 and cond.shape[0] != n:
             raise ValueError(f"cond must be [{n}, Y] or [Y], got {list(cond.shape)}")
     c, h = model.layout.num_channels, model.config.horizon
-    parts = []
-    for s in mine:
-        if sizes[s] == 0:
-            continue
+
+    def shard(s: int) -> torch.Tensor:
         shard_cond = cond if cond is None or cond.ndim == 1 else cond[offsets[s]: offsets[s] + sizes[s]]
-        parts.append(model.sample_channels(sizes[s], cond=shard_cond,
-                                           generator=shard_generator(seed, s, config.generator_device), **kwargs))
+        return model.sample_channels(sizes[s], cond=shard_cond,
+                                     generator=shard_generator(seed, s, config.generator_device), **kwargs)
+
+    parts = map_shards(shard, [s for s in mine if sizes[s] > 0], config.shard_threads, model.device)
     local = torch.cat(parts) if parts else torch.empty(0, c, h, device=model.device)
     if not process_group_initialized() or size == 1:
         return local

@@ -53,7 +53,9 @@ whole round (:func:`~torchrl_coda.diffusion.distributed.sample_channels_distribu
 adaptive probe runs on every rank with the broadcast probe seed and rank 0's choice of lambda is
 used everywhere; a staleness check regenerates on every rank when it is stale on any rank. Every
 rank must call the source (or its transform / collector) the same number of times; with no
-process group the flag changes nothing.
+process group the flag changes nothing, unless it is a ``DistributedConfig`` with
+``shard_threads > 1``: then the round's shards run side by side on this process's threads (the
+same trajectories as that config would give one rank of a process group of one).
 """
 
 from __future__ import annotations
@@ -108,9 +110,12 @@ class SyntheticConfig:
         distributed: inside a ``torch.distributed`` process group, generate each round sharded
             across the ranks and gathered on every rank (``True``, or a
             :class:`~torchrl_coda.diffusion.distributed.DistributedConfig` for its
-            ``num_shards`` / ``generator_device``; see the module docstring). ``False`` (default),
-            or no process group: this process generates alone. Do not combine with a buffer's
-            ``prefetch`` (collectives from a background thread).
+            ``num_shards`` / ``generator_device`` / ``shard_threads``; see the module docstring).
+            ``False`` (default), or no process group: this process generates alone, except that
+            a ``DistributedConfig(shard_threads=T)`` with ``T > 1`` generates each round as
+            ``num_shards`` shards on ``T`` threads of this process (CPU; faster than ``T``
+            intra-op threads for the small U-Net). Do not combine with a buffer's ``prefetch``
+            (collectives, or the thread count, changed from a background thread).
     """
 
     num_trajectories: int = 1000
@@ -370,8 +375,12 @@ class SyntheticSource:
 
     @property
     def sharded(self) -> bool:
-        """Whether rounds are generated across the ranks (``distributed`` set and a process group up)."""
-        return self.config.distributed is not False and process_group_initialized()
+        """Whether rounds are generated in shards: across the ranks (``distributed`` set and a
+        process group up), or on this process's threads (a ``DistributedConfig`` with
+        ``shard_threads > 1``)."""
+        d = self.config.distributed
+        threaded = isinstance(d, DistributedConfig) and d.shard_threads > 1
+        return d is not False and (process_group_initialized() or threaded)
 
     def _distributed_config(self) -> DistributedConfig:
         d = self.config.distributed

@@ -152,7 +152,9 @@ class CODATransform(Transform):
         distributed: inside a ``torch.distributed`` job, generate each pool sharded across the
             ranks and gathered on every rank (``True`` or a ``DistributedConfig``;
             :class:`~torchrl_coda.replay.synthetic.SyntheticConfig`); every rank must sample
-            its buffer the same number of times, and not with ``prefetch``.
+            its buffer the same number of times, and not with ``prefetch``. On one machine,
+            ``DistributedConfig(num_shards=2, shard_threads=2)`` generates each pool as two
+            shards on two threads of this process (no process group needed).
 
     Attributes:
         num_samples, num_refreshes: ``sample()`` calls and pool generations so far.
