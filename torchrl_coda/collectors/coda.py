@@ -38,7 +38,7 @@ exactly the keys of one offline sample (``like``; see :func:`conform_to`).
 
 Regeneration: by default every iteration generates a new batch (``refresh_every=1``). With
 ``refresh_every=K`` and/or ``stale_nats`` (staleness-aware regeneration, see
-:class:`~torchrl_coda.replay.synthetic.RefreshSchedule`) an iteration reuses the last batch
+:class:`~torchrl_coda.replay.refresh.RefreshSchedule`) an iteration reuses the last batch
 while it is fresh: it yields that batch again (a copy), or, with ``replay_buffer``, writes
 nothing and yields ``None``; a new batch is generated when the last one is ``K`` iterations
 old or when its mean log-likelihood per action entry under the current policy (a probe of
@@ -71,18 +71,11 @@ from torchrl.collectors import BaseCollector
 
 from torchrl_coda.diffusion.guidance import PolicyGuidance
 from torchrl_coda.diffusion.model import TrajectoryDiffusion
+from torchrl_coda.replay.adaptive_scale import AdaptiveScale, resolve_guidance_scale
 from torchrl_coda.replay.progress import LOGGER, report_refresh, report_start
-from torchrl_coda.replay.synthetic import (
-    AdaptiveScale,
-    RefreshSchedule,
-    SyntheticConfig,
-    SyntheticSource,
-    conform_to,
-    cut_after_terminal,
-    policy_fingerprint,
-    resolve_guidance_scale,
-    valid_transitions,
-)
+from torchrl_coda.replay.refresh import RefreshSchedule
+from torchrl_coda.replay.rows import conform_to, cut_after_terminal, valid_transitions
+from torchrl_coda.replay.synthetic import SyntheticConfig, SyntheticSource, policy_fingerprint
 
 TRAJ_IDS = ("collector", "traj_ids")
 
@@ -96,7 +89,7 @@ class CODACollectorConfig:
             ``ceil(frames_per_batch / H)`` windows of ``H`` steps.
         total_frames: stop after this many frames (``-1``: never stop).
         guidance_scale: lambda of :class:`PolicyGuidance` (paper: 0.6 to 1.0 on MaMuJoCo), or
-            ``"auto"`` / an :class:`~torchrl_coda.replay.synthetic.AdaptiveScale`: lambda chosen
+            ``"auto"`` / an :class:`~torchrl_coda.replay.adaptive_scale.AdaptiveScale`: lambda chosen
             per batch (one generation round) from a probe of a log grid.
         schedule: guidance schedule name (default ``"cosine"``, see ``guidance_schedule``).
         cfg_scale: CFG weight ``w`` when a ``condition`` is used (paper: 1.0).
@@ -185,7 +178,7 @@ class CODACollector(BaseCollector):
     Attributes:
         num_refreshes: batches generated so far.
         last_refresh: the last generation: step (iteration), cause, seconds, the probe's
-            log-likelihoods (:class:`~torchrl_coda.replay.synthetic.RefreshSchedule`).
+            log-likelihoods (:class:`~torchrl_coda.replay.refresh.RefreshSchedule`).
         last_check: the last staleness check.
     """
 

@@ -438,7 +438,7 @@ def fit_distributed(
                          "with no process group (or a world of one), or one thread per rank")
     params = [p for p in model.denoiser.parameters() if p.requires_grad]
 
-    def shard_gradients(j: int) -> tuple[float, tuple]:
+    def shard_gradients(j: int, forward=forward) -> tuple[float, tuple]:
         """Shard ``j``'s loss ``L_j`` and the gradients of ``L_j / k`` (on its own thread)."""
         x, cond, mask = model._draw_batch(condition, gens[j], b)
         loss = edm_loss(forward, x, model.config.loss, cond=cond, cond_mask=mask, generator=gens[j])

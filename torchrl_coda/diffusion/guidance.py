@@ -233,7 +233,7 @@ class PolicyGuidance:
     def with_scale(self, scale: float) -> "PolicyGuidance":
         """A copy with another lambda (same policy reference, schedule and log-density).
 
-        Used by per-round scale selection (:class:`torchrl_coda.replay.synthetic.AdaptiveScale`),
+        Used by per-round scale selection (:class:`torchrl_coda.replay.adaptive_scale.AdaptiveScale`),
         which keeps this object stateless.
         """
         scale = float(scale)

@@ -13,7 +13,7 @@ that is regenerated for the *live* policy every ``refresh_every`` samples (and, 
 Staleness-aware regeneration: ``CODATransform(..., stale_nats=0.01, stale_check_every=10)``
 also regenerates when the pool's mean log-likelihood per action entry under the current policy
 (the guidance's log-density on a fixed probe of the pool) has fallen by more than 0.01 nats
-since generation (:class:`~torchrl_coda.replay.synthetic.RefreshSchedule`). Every refresh and
+since generation (:class:`~torchrl_coda.replay.refresh.RefreshSchedule`). Every refresh and
 its cause (``"first"``, ``"period"``, ``"stale"``, ``"manual"``) is in ``transform.last_refresh``,
 the last check in ``transform.last_check``.
 
@@ -78,20 +78,13 @@ from torchrl.envs.transforms import Transform
 from torchrl_coda.data.keys import SYNTHETIC
 from torchrl_coda.diffusion.guidance import PolicyGuidance
 from torchrl_coda.diffusion.model import TrajectoryDiffusion
+from torchrl_coda.replay.adaptive_scale import AdaptiveScale, resolve_guidance_scale
 from torchrl_coda.replay.priorities import guard_priorities
 from torchrl_coda.replay.progress import LOGGER, report_refresh, report_start
-from torchrl_coda.replay.synthetic import (
-    LOSS_MASK,
-    AdaptiveScale,
-    RefreshSchedule,
-    SyntheticConfig,
-    SyntheticSource,
-    conform_to,
-    cut_after_terminal,
-    policy_fingerprint,
-    resolve_guidance_scale,
-    valid_transitions,
-)
+from torchrl_coda.replay.refresh import RefreshSchedule
+from torchrl_coda.replay.rows import LOSS_MASK, conform_to, cut_after_terminal, valid_transitions
+from torchrl_coda.replay.synthetic import SyntheticConfig, SyntheticSource, policy_fingerprint
+
 
 def _check_common_shapes(batch: TensorDictBase, rows: TensorDictBase) -> None:
     """Raise a ``ValueError`` naming the key if synthetic rows do not fit the buffer's batch.
@@ -128,7 +121,7 @@ class CODATransform(Transform):
             (paper: every 4 epochs; PGD: every 10k updates); ``None``: no fixed period (only
             with ``stale_nats``, or a pool generated once). The first sample always generates.
         guidance_scale: lambda of :class:`PolicyGuidance`; ``"auto"`` (or an
-            :class:`~torchrl_coda.replay.synthetic.AdaptiveScale`) chooses lambda at every
+            :class:`~torchrl_coda.replay.adaptive_scale.AdaptiveScale`) chooses lambda at every
             refresh from a probe of a log grid (likelihood peak, realism kept); the choice is in
             ``transform.source.last_round``.
         schedule: guidance schedule name (``"cosine"``).
@@ -159,7 +152,7 @@ class CODATransform(Transform):
     Attributes:
         num_samples, num_refreshes: ``sample()`` calls and pool generations so far.
         last_refresh: the last refresh and its cause (see
-            :class:`~torchrl_coda.replay.synthetic.RefreshSchedule`; ``None`` before the first).
+            :class:`~torchrl_coda.replay.refresh.RefreshSchedule`; ``None`` before the first).
         last_check: the last staleness check (``None`` before the first).
         last_synthetic: ``[B]`` bool, the synthetic rows of the last batch (``None`` before).
     """
