@@ -39,7 +39,7 @@ reference network (the maths: the fast network does the same multiply-adds, and 
 0.4 % more, a matrix-vector product for its LayerNorm variances, less the weight-only products it
 caches between calls; both counts are in the JSON), the fit step's
 (forward + backward) and the guidance's per step (actor forward + backward). Before every
-round a float32 1024x1024 matmul loop measures the machine's rate *at the timing's own thread
+round a float32 matmul loop (1024^2 on the CPU, 8192^2 on a GPU) measures the machine's rate *at the timing's own thread
 count*, so each repeat is set against a rate measured next to it:
 ``floor = FLOPs / rate`` and ``ratio_i = t_i / floor_i``; the tables use medians over repeats.
 
@@ -147,16 +147,26 @@ def import_k_diffusion_sampling():
     return kds, f"k-diffusion {version}, imported with stubs for {sorted(finder.used)} (never called)"
 
 
-def matmul_rate(size: int = 1024, repeats: int = 3) -> dict:
-    """float32 GEMM rate in FLOP/s, best of ``repeats``, on the wall and the process CPU clocks."""
-    a, b = torch.randn(size, size), torch.randn(size, size)
+def matmul_rate(device: torch.device = torch.device("cpu"), repeats: int = 3) -> dict:
+    """float32 GEMM rate in FLOP/s, best of ``repeats``, on the wall and the process CPU clocks.
+
+    1024^2 on the CPU; on a GPU 8192^2, 10 products per repeat, synchronised (at the backend's
+    fp32 setting: ``torch.backends.cuda.matmul.allow_tf32``, recorded in the JSON).
+    """
+    size, reps = (8192, 10) if device.type == "cuda" else (1024, 1)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
+    a, b = torch.randn(size, size, device=device), torch.randn(size, size, device=device)
     a @ b
+    sync()
     wall = cpu = float("inf")
     for _ in range(repeats):
         t, c = time.perf_counter(), time.process_time()
-        a @ b
+        for _ in range(reps):
+            a @ b
+        sync()
         wall, cpu = min(wall, time.perf_counter() - t), min(cpu, time.process_time() - c)
-    return {"wall": 2 * size**3 / wall, "cpu": 2 * size**3 / max(cpu, 1e-9)}
+    flops = 2 * size**3 * reps
+    return {"wall": flops / wall, "cpu": flops / max(cpu, 1e-9)}
 
 
 def timed(fn, sync) -> dict:
@@ -244,11 +254,14 @@ def main() -> dict:
                     module(x, sigma)
         return run
 
+    def stream():  # the noise drawn on the model's device (a CPU stream would dominate a GPU run)
+        return torch.Generator(device=device).manual_seed(0)
+
     def unguided():
-        model.sample_channels(n, generator=torch.Generator().manual_seed(0))
+        model.sample_channels(n, generator=stream())
 
     def guided():
-        model.sample_channels(n, guidance=guidance, generator=torch.Generator().manual_seed(0))
+        model.sample_channels(n, guidance=guidance, generator=stream())
 
     def k_diffusion():
         torch.manual_seed(0)  # sample_heun draws its churn noise from the global RNG
@@ -275,12 +288,13 @@ def main() -> dict:
             fitter.prepare_data(layout.from_channels(model.sample_channels(2 * n, generator=torch.Generator().manual_seed(2))))
         rows["fit_shards_loop"] = lambda: fitter.fit(steps=FIT_STEPS, distributed=in_a_loop, progress=False)
         rows["fit_shards_threads"] = lambda: fitter.fit(steps=FIT_STEPS, distributed=on_threads, progress=False)
-    for fn in rows.values():  # warm-up (allocator, oneDNN primitive caches)
+    for fn in rows.values():  # warm-up (allocator, oneDNN primitive caches, cuDNN algorithm choice)
         fn()
+        sync()
     times = {k: [] for k in rows}
     rates = []
     for _ in range(args.repeats):
-        rates.append(matmul_rate())
+        rates.append(matmul_rate(device))
         for name, fn in rows.items():
             times[name].append(timed(fn, sync))
     load_after = os.getloadavg()
@@ -340,10 +354,12 @@ def main() -> dict:
         "date": datetime.datetime.now().isoformat(timespec="seconds"),
         "machine": {"processor": platform.processor() or platform.machine(), "cpu_count": os.cpu_count(),
                     "threads": torch.get_num_threads(), "device": str(device), "torch": torch.__version__,
-                    "cuda_device": torch.cuda.get_device_name() if device.type == "cuda" else None},
+                    "cuda_device": torch.cuda.get_device_name() if device.type == "cuda" else None,
+                    "tf32": {"matmul": torch.backends.cuda.matmul.allow_tf32,
+                             "cudnn": torch.backends.cudnn.allow_tf32} if device.type == "cuda" else None},
         "notes": {"load": {"getloadavg_before": load_before, "getloadavg_after": load_after},
                   "k_diffusion": kd_note,
-                  "timing": "rows interleaved per round; a 1024^2 fp32 matmul rate measured before "
+                  "timing": "rows interleaved per round; an fp32 matmul rate (1024^2 CPU, 8192^2 GPU) measured before "
                             "every round at the same thread count; medians over rounds",
                   "max_abs_diff_network_vs_reference": max_diff},
         "shape": {"n": n, "channels": c, "horizon": h, "sampler_steps": s.num_steps, "network_calls": calls,
@@ -357,6 +373,8 @@ def main() -> dict:
         "flops_guidance_per_step": flops_guidance_step,
         "matmul_flops_per_s": rate,
         "seconds": seconds,
+        "trajectories_per_s": {k: n / v["wall"] for k, v in seconds.items()
+                               if k in ("unguided", "guided", "k_diffusion", "unguided_shards", "guided_shards")},
         "compute_floor_seconds": {k: {cl: v / rate[cl] for cl in clocks} for k, v in floor_flops.items()},
         "ratios": ratios,
         "targets": TARGETS,
