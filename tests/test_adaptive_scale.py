@@ -48,7 +48,7 @@ def saturated_model():
     """H = 1, no state (polynomial-game layout), 40 % of the actions at +-1."""
     g = torch.Generator().manual_seed(0)
     data = stateless_pairs(saturated_actions(2000, g))
-    model = TrajectoryDiffusion.from_data(data, config(1))
+    model = TrajectoryDiffusion.from_data(data, config(1), seed=0)
     model.fit(steps=150, generator=g, progress=False)
     return model, data
 
@@ -58,7 +58,7 @@ def sliced_model():
     """H = 4 with a global state that the observations slice exactly."""
     g = torch.Generator().manual_seed(0)
     data = sliced_episodes(100, 10, g)
-    model = TrajectoryDiffusion.from_data(data, config(4))
+    model = TrajectoryDiffusion.from_data(data, config(4), seed=0)
     model.fit(steps=300, generator=g, progress=False)
     return model, data
 

@@ -57,11 +57,9 @@ process with ``W = 1``, and nothing in the package changes unless one of them is
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import inspect
 import os
 import signal
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable
 
@@ -72,7 +70,25 @@ from tqdm.auto import tqdm
 
 from torchrl_coda.checkpoint import atomic_save, install_deferring_handlers, load_checkpoint
 from torchrl_coda.diffusion.loss import edm_loss
-from torchrl_coda.utils import randint
+from torchrl_coda.diffusion.process_group import (  # noqa: F401 - re-exported: part of this module's API
+    all_reduce_floats,
+    any_rank,
+    broadcast_,
+    broadcast_float,
+    broadcast_seed,
+    comm_device,
+    process_group_initialized,
+    world,
+)
+from torchrl_coda.diffusion.shards import (  # noqa: F401 - re-exported: part of this module's API
+    check_threads_device,
+    local_shards,
+    map_shards,
+    one_intra_op_thread,
+    shard_generator,
+    shard_seed,
+    shard_sizes,
+)
 
 __all__ = [
     "DistributedConfig",
@@ -128,155 +144,6 @@ class DistributedConfig:
             raise ValueError(f"DistributedConfig.shard_threads must be >= 1, got {self.shard_threads}")
 
 
-# ------------------------------------------------------------------------ process group
-
-
-def world(group=None) -> tuple[int, int]:
-    """``(rank, world_size)`` in ``group`` (the default group), ``(0, 1)`` without a process group."""
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_rank(group), dist.get_world_size(group)
-    return 0, 1
-
-
-def process_group_initialized() -> bool:
-    """Whether a ``torch.distributed`` process group is up in this process."""
-    return dist.is_available() and dist.is_initialized()
-
-
-def _comm_device(device: torch.device, group=None) -> torch.device:
-    """Where tensors go for a collective: CUDA for NCCL, the CPU for gloo."""
-    backend = str(dist.get_backend(group)).lower()
-    if device.type == "cuda" and "nccl" in backend:
-        return device
-    if "nccl" in backend and "gloo" not in backend:
-        return torch.device("cuda", torch.cuda.current_device())
-    return torch.device("cpu")
-
-
-def _broadcast_(tensors, group=None) -> None:
-    """Copy rank 0's values of ``tensors`` into every rank's (in place)."""
-    src = dist.get_global_rank(group, 0) if group is not None else 0
-    for t in tensors:
-        dev = _comm_device(t.device, group)
-        buf = t.detach() if t.device == dev else t.detach().to(dev)
-        dist.broadcast(buf, src, group=group)
-        if buf is not t:
-            with torch.no_grad():
-                t.copy_(buf)
-
-
-def _all_reduce(values: list[float], op, device: torch.device, group=None) -> list[float]:
-    """Reduce a few float64 scalars over the ranks (``values`` unchanged without a group)."""
-    if not process_group_initialized():
-        return list(values)
-    t = torch.tensor(values, dtype=torch.float64, device=_comm_device(device, group))
-    dist.all_reduce(t, op=op, group=group)
-    return t.tolist()
-
-
-def broadcast_seed(generator: torch.Generator | None, group=None) -> int:
-    """A seed drawn from ``generator`` on every rank, rank 0's value returned on every rank.
-
-    Every rank draws (so the ranks' generators advance alike); rank 0's draw wins, so the ranks
-    agree even if their generators were seeded differently. Without a process group: the draw.
-    """
-    seed = int(randint(2**62, (1,), generator))
-    if not process_group_initialized():
-        return seed
-    t = torch.tensor([seed], dtype=torch.int64, device=_comm_device(torch.device("cpu"), group))
-    dist.broadcast(t, dist.get_global_rank(group, 0) if group is not None else 0, group=group)
-    return int(t.item())
-
-
-def broadcast_float(value: float, group=None) -> float:
-    """Rank 0's ``value`` on every rank (``value`` itself without a process group)."""
-    if not process_group_initialized():
-        return float(value)
-    t = torch.tensor([float(value)], dtype=torch.float64, device=_comm_device(torch.device("cpu"), group))
-    dist.broadcast(t, dist.get_global_rank(group, 0) if group is not None else 0, group=group)
-    return float(t.item())
-
-
-def any_rank(flag: bool, group=None) -> bool:
-    """``True`` on every rank if ``flag`` is true on any rank (``flag`` without a process group)."""
-    return bool(_all_reduce([float(bool(flag))], dist.ReduceOp.MAX, torch.device("cpu"), group)[0])
-
-
-# ------------------------------------------------------------------------ shards
-
-
-def shard_seed(seed: int, shard: int) -> int:
-    """The seed of shard ``shard``'s stream: a 63-bit hash of ``(seed, shard)``."""
-    digest = hashlib.blake2b(f"torchrl_coda/shard/{int(seed)}/{int(shard)}".encode(), digest_size=8).digest()
-    return int.from_bytes(digest, "little") & (2**63 - 1)
-
-
-def shard_generator(seed: int, shard: int, device: str | torch.device = "cpu") -> torch.Generator:
-    """A ``torch.Generator`` on ``device`` seeded with :func:`shard_seed` ``(seed, shard)``."""
-    return torch.Generator(device=device).manual_seed(shard_seed(seed, shard))
-
-
-def shard_sizes(n: int, num_shards: int) -> list[int]:
-    """``n`` items over ``num_shards`` shards: ``n // S`` each, one more for the first ``n % S``."""
-    q, r = divmod(int(n), int(num_shards))
-    return [q + (s < r) for s in range(int(num_shards))]
-
-
-@contextlib.contextmanager
-def one_intra_op_thread():
-    """PyTorch's intra-op thread count set to 1 for the block, then restored.
-
-    A thread started inside the block takes one intra-op thread for its whole life (PyTorch
-    initialises a thread's OpenMP team size on its first parallel op, from the global count).
-    """
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
-
-
-def _check_threads_device(threads: int, device) -> None:
-    if threads > 1 and torch.device(device).type != "cpu":
-        raise ValueError(f"shard_threads > 1 runs shards on CPU threads; this model is on {device}: "
-                         "run one process per device with torchrun instead")
-
-
-def map_shards(fn: Callable, shards, threads: int = 1, device: torch.device | str = "cpu") -> list:
-    """``[fn(s) for s in shards]``, the shards run concurrently on up to ``threads`` threads.
-
-    Each thread has one intra-op thread (:func:`one_intra_op_thread`), so ``W`` shards on ``W``
-    cores run side by side instead of splitting every small op ``W`` ways: with the paper's
-    width-16 U-Net on 2 idle cores, two shards on two threads sample 1.08x and fit 1.14x faster
-    than the same work on two intra-op threads (``benchmarks/sampler.py --threads 2``, 1000
-    trajectories / windows). PyTorch releases the GIL inside its ops, and
-    each shard is the same computation with its own generator as when run alone with one
-    intra-op thread, so the results are bit-equal to the loop (``tests/test_distributed.py``).
-    Grad mode is per thread: ``fn`` sets its own (a new thread starts with grad enabled).
-
-    Raises:
-        ValueError: ``threads > 1`` on a non-CPU device (one process per GPU instead: torchrun).
-    """
-    shards = list(shards)
-    threads = min(int(threads), len(shards))
-    if threads <= 1:
-        return [fn(s) for s in shards]
-    _check_threads_device(threads, device)
-    with one_intra_op_thread(), ThreadPoolExecutor(threads, thread_name_prefix="torchrl_coda-shard") as pool:
-        return list(pool.map(fn, shards))
-
-
-def _local_shards(num_shards: int | None, group=None) -> tuple[int, int, int, range]:
-    """``(rank, world_size, S, this rank's shards)``; checks that ``W`` divides ``S``."""
-    rank, size = world(group)
-    s = size if num_shards is None else int(num_shards)
-    if s < 1 or s % size:
-        raise ValueError(f"num_shards = {s} must be a positive multiple of the world size {size}")
-    k = s // size
-    return rank, size, s, range(rank * k, (rank + 1) * k)
-
-
 # ------------------------------------------------------------------------ fit
 
 
@@ -293,13 +160,13 @@ class _Denoiser:
 
 def _sync_start(model, config: DistributedConfig, group) -> None:
     """Check that the ranks agree on the step; broadcast rank 0's model state to all ranks."""
-    lo, hi = _all_reduce([-float(model.step), float(model.step)], dist.ReduceOp.MAX, model.device, group)
+    lo, hi = all_reduce_floats([-float(model.step), float(model.step)], dist.ReduceOp.MAX, model.device, group)
     if -lo != hi:
         raise ValueError(f"the ranks' models are at different fit steps ({int(-lo)} to {int(hi)}); "
                          "start every rank from the same model or checkpoint")
     if config.broadcast_state:
         with torch.no_grad():
-            _broadcast_(list(model.parameters()) + list(model.buffers()), group)
+            broadcast_(list(model.parameters()) + list(model.buffers()), group)
         rank, _ = world(group)
         if rank != 0 and model._data is not None:  # normalised windows under rank 0's normaliser
             model._data["norm"] = model.normalizer(model._data["raw"].T).T.contiguous()
@@ -310,7 +177,7 @@ def _gather_states(gens: list[torch.Generator], device: torch.device, group) -> 
     if not process_group_initialized():
         return [g.get_state() for g in gens]
     local = torch.stack([g.get_state() for g in gens])
-    dev = _comm_device(device, group)
+    dev = comm_device(device, group)
     parts = [torch.empty_like(local, device=dev) for _ in range(world(group)[1])]
     dist.all_gather(parts, local.to(dev), group=group)
     # one tensor per state, not views of one storage (Generator.set_state needs an offset of 0)
@@ -390,7 +257,7 @@ def fit_distributed(
     from torchrl_coda.diffusion.model import _require_model_checkpoint
 
     config = config or DistributedConfig()
-    rank, size, num_shards, mine = _local_shards(config.num_shards, group)
+    rank, size, num_shards, mine = local_shards(config.num_shards, group)
     batch = model.config.batch_size
     if batch % num_shards:
         raise ValueError(f"batch_size = {batch} must be a multiple of num_shards = {num_shards} "
@@ -444,7 +311,7 @@ def fit_distributed(
         loss = edm_loss(forward, x, model.config.loss, cond=cond, cond_mask=mask, generator=gens[j])
         return float(loss.detach()), torch.autograd.grad(loss / k, params, allow_unused=True)
 
-    _check_threads_device(threads, model.device)
+    check_threads_device(threads, model.device)
     model._fit_target = model.step + steps
     losses: list[float] = []
     pending: list[int] = []
@@ -475,7 +342,7 @@ def fit_distributed(
             model.optimizer.step()
             model.ema.update_parameters(model.denoiser)
             model.step += 1
-            total, flag = _all_reduce([local, float(bool(pending))], dist.ReduceOp.SUM, model.device, group)
+            total, flag = all_reduce_floats([local, float(bool(pending))], dist.ReduceOp.SUM, model.device, group)
             value = total / num_shards
             losses.append(value)
             if callback is not None:
@@ -536,7 +403,7 @@ def sample_channels_distributed(
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}")
     config = config or DistributedConfig()
-    rank, size, num_shards, mine = _local_shards(config.num_shards, group)
+    rank, size, num_shards, mine = local_shards(config.num_shards, group)
     sizes = shard_sizes(n, num_shards)
     offsets = [sum(sizes[:s]) for s in range(num_shards)]
     cond = kwargs.pop("cond", None)
@@ -557,7 +424,7 @@ def sample_channels_distributed(
         return local
     k = num_shards // size
     counts = [sum(sizes[r * k:(r + 1) * k]) for r in range(size)]
-    dev = _comm_device(model.device, group)
+    dev = comm_device(model.device, group)
     padded = torch.zeros(max(counts), c, h, dtype=local.dtype, device=dev)
     padded[: local.shape[0]] = local.to(dev)
     gathered = [torch.empty_like(padded) for _ in range(size)]

@@ -23,7 +23,7 @@ import torch
 from tensordict import TensorDictBase
 
 from torchrl_coda.data.trajectories import MASK
-from torchrl_coda.diffusion.distributed import any_rank
+from torchrl_coda.diffusion.process_group import any_rank
 
 if TYPE_CHECKING:
     from torchrl_coda.replay.synthetic import SyntheticSource

@@ -41,15 +41,10 @@ from typing import Callable
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_coda.diffusion.distributed import (
-    DistributedConfig,
-    broadcast_float,
-    broadcast_seed,
-    process_group_initialized,
-    sample_channels_distributed,
-)
+from torchrl_coda.diffusion.distributed import DistributedConfig, sample_channels_distributed
 from torchrl_coda.diffusion.guidance import PolicyGuidance
 from torchrl_coda.diffusion.model import TrajectoryDiffusion
+from torchrl_coda.diffusion.process_group import broadcast_float, broadcast_seed, process_group_initialized
 from torchrl_coda.replay.adaptive_scale import (  # noqa: F401 - re-exported: this module's names before the split
     AdaptiveScale,
     ObservationStateConsistency,
