@@ -41,7 +41,7 @@ def random_episodes(
             ("next", "done"): done,
             ("next", "truncated"): done.clone(),
             ("next", "terminated"): torch.zeros_like(done),
-            "episode": torch.arange(t)[:, None] // length,
+            "episode": torch.arange(t) // length,  # [T] ids, as load_vault gives them
         },
         [t],
     )

@@ -105,7 +105,6 @@ class RecordingSlices(RecordingSampler):
 
 def test_synthetic_windows_never_reach_a_prioritised_samplers_update():
     data = window_model(H)[1].clone()
-    data.set("episode", data["episode"].squeeze(-1))
     sampler = RecordingSlices()
     rb = make_transform(ratio=0.5).attach(buffer(data=data, sampler=sampler, batch_size=8 * (H - 1)))
     sampler.calls.clear()
@@ -265,7 +264,6 @@ def test_vault_batch_needs_no_fill():
 
 def test_steps_after_a_synthetic_terminal_are_cut():
     data = window_model(H)[1].clone()
-    data.set("episode", data["episode"].squeeze(-1))
     data.set("is_init", torch.zeros(data.shape[0], 1, dtype=torch.bool))
     sampler = SliceSampler(slice_len=H - 1, traj_key="episode", strict_length=True, output_layout="batch_time")
     rb = buffer(data=data, sampler=sampler, batch_size=8 * (H - 1))

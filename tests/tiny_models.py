@@ -72,7 +72,7 @@ def mamujoco_data(n_episodes=6, length=30, seed=0, S=17, N=2, O=12, A=3):
             ("next", "done"): done.clone(),
             ("next", "terminated"): torch.zeros_like(done),
             ("next", "truncated"): done.clone(),
-            "episode": torch.arange(t)[:, None] // length,
+            "episode": torch.arange(t) // length,  # [T] ids, as load_vault gives them
         },
         [t],
     )
