@@ -52,6 +52,13 @@ weights, not of which rank computed which shard.
 Without a process group (``torch.distributed`` not initialised) every function runs in this
 process with ``W = 1``, and nothing in the package changes unless one of them is called (or
 ``distributed=`` is passed): the single-process paths are untouched.
+
+Within a process the shards run one after the other, or side by side on
+``DistributedConfig.shard_threads`` threads with one intra-op thread each
+(:func:`~torchrl_coda.diffusion.shards.map_shards`; CPU only, not under DDP for the fit): the
+result is the same, bit for bit, as the loop at one intra-op thread. The shard streams, sizes and
+threads live in :mod:`torchrl_coda.diffusion.shards`, the collectives in
+:mod:`torchrl_coda.diffusion.process_group`; both are re-exported here.
 """
 
 from __future__ import annotations
@@ -127,7 +134,8 @@ class DistributedConfig:
             with one intra-op thread (CPU models; see :func:`map_shards`). The result does not
             depend on it. With no process group and ``shard_threads > 1``, a
             :class:`~torchrl_coda.replay.synthetic.SyntheticSource` given this config shards its
-            rounds in this process. A fit with it needs no process group or a world of one.
+            rounds in this process. A fit with it needs no process group or a world of one
+            (and calls a conditional model's ``condition`` from several threads at once).
     """
 
     seed: int = 0

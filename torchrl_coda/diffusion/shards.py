@@ -55,6 +55,7 @@ def one_intra_op_thread():
 
 
 def check_threads_device(threads: int, device) -> None:
+    """Raise ``ValueError`` for ``threads > 1`` on a non-CPU device (see :func:`map_shards`)."""
     if threads > 1 and torch.device(device).type != "cpu":
         raise ValueError(f"shard_threads > 1 runs shards on CPU threads; this model is on {device}: "
                          "run one process per device with torchrun instead")
