@@ -17,8 +17,10 @@
 #       --platform manylinux_2_28_x86_64 --platform any -d .whl torchrl==0.15.0 tensordict==0.15.7 \
 #       pyvers hoptorch pettingzoo==1.27.0 gymnasium==1.4.0 farama-notifications k-diffusion==0.1.1
 #
-# (about 6 MB; MuJoCo and gymnasium-robotics are left out: 45 MB more, and tests/test_cuda.py needs
-# neither) and run, with the device tool: command `bash benchmarks/device_check.sh`, carry [".whl"].
+# (5.5 MB; MuJoCo and gymnasium-robotics are left out: 45 MB more, which tests/test_cuda.py and the
+# sampler benchmark do not need, so the suite's MaMuJoCo tests fail there unless they are added:
+# mujoco==4.0.1 mujoco-core mujoco-studio glfw pyopengl gymnasium-robotics==1.4.2) and run, with the
+# device tool: command `bash benchmarks/device_check.sh`, carry [".whl"], about 10 minutes.
 set -uo pipefail
 OUT=${OUT:-benchmarks/results/gpu}
 mkdir -p "$OUT"
