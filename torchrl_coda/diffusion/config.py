@@ -28,6 +28,10 @@ class DiffusionConfig:
         ema_decay: decay of the weight EMA used for sampling.
         num_knots: CDF knots per channel.
         sample_batch_size: trajectories per sampler call (bounds memory).
+        trace_sampling: replay the sampler's denoiser calls from a TorchScript trace for batches of
+            ``trace_min_batch`` trajectories or more (bit-equal outputs, less Python per call;
+            :mod:`torchrl_coda.diffusion.traced`). ``False``: call the module.
+        trace_min_batch: smallest traced batch (a trace costs about two forwards to record).
     """
 
     horizon: int = 20
@@ -43,6 +47,8 @@ class DiffusionConfig:
     ema_decay: float = 0.999
     num_knots: int = 1024
     sample_batch_size: int = 4096
+    trace_sampling: bool = True
+    trace_min_batch: int = 256
 
     def __post_init__(self):
         if self.horizon < 1:
@@ -51,7 +57,7 @@ class DiffusionConfig:
             raise ValueError(f"DiffusionConfig.cond_dropout must be in [0, 1), got {self.cond_dropout}")
         if self.sigma_data is not None and not self.sigma_data > 0:
             raise ValueError(f"DiffusionConfig.sigma_data must be > 0 or None, got {self.sigma_data}")
-        for name in ("lr", "batch_size", "sample_batch_size"):
+        for name in ("lr", "batch_size", "sample_batch_size", "trace_min_batch"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"DiffusionConfig.{name} must be > 0, got {getattr(self, name)}")
 

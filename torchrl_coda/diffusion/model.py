@@ -35,6 +35,7 @@ from torchrl_coda.diffusion.loss import edm_loss
 from torchrl_coda.diffusion.precond import EDMPrecond
 from torchrl_coda.diffusion.sampler import heun_sampler
 from torchrl_coda.diffusion.schedule import karras_sigmas
+from torchrl_coda.diffusion.traced import sampling_denoiser
 from torchrl_coda.diffusion.unet1d import TemporalUNet1D
 from torchrl_coda.checkpoint import atomic_save, install_deferring_handlers, load_checkpoint
 from torchrl_coda.utils import rand, randint, randn, resolve_device
@@ -439,6 +440,8 @@ class TrajectoryDiffusion(torch.nn.Module):
         s = self.config.sampler
         sigmas = karras_sigmas(s.num_steps, s.sigma_min, s.sigma_max, s.rho)
         net = self.ema.module if use_ema else self.denoiser
+        if self.config.trace_sampling:  # the same ops replayed from a trace (bit-equal), see traced.py
+            net = sampling_denoiser(net, self.config.trace_min_batch)
         hook = guidance.step_hook(self.layout, self.normalizer) if guidance is not None else None
         out = []
         c, h = self.layout.num_channels, self.config.horizon

@@ -66,7 +66,7 @@ def map_shards(fn: Callable, shards, threads: int = 1, device: torch.device | st
 
     Each thread has one intra-op thread (:func:`one_intra_op_thread`), so ``W`` shards on ``W``
     cores run side by side instead of splitting every small op ``W`` ways: with the paper's
-    width-16 U-Net on 2 idle cores, two shards on two threads sample 1.08x and fit 1.14x faster
+    width-16 U-Net on 2 idle cores, two shards on two threads sample 1.11x and fit 1.09x faster
     than the same work on two intra-op threads (``benchmarks/sampler.py --threads 2``, 1000
     trajectories / windows). PyTorch releases the GIL inside its ops, and
     each shard is the same computation with its own generator as when run alone with one
