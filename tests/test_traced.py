@@ -46,6 +46,25 @@ def test_replays_are_bit_equal_and_retraced_when_shapes_or_weights_change(genera
     assert traced.num_traced == 4
 
 
+def test_no_trace_under_a_dispatch_mode_and_flops_are_counted(generator):
+    """A trace recorded under ``FlopCounterMode`` would hold the mode's results as constants."""
+    from torch.utils.flop_counter import FlopCounterMode
+
+    den = _denoiser()
+    traced = SamplingDenoiser(den, min_batch=1)
+    x, sigma = torch.randn(4, 7, 6, generator=generator), torch.ones(4)
+    counts = []
+    with torch.no_grad():
+        den(x, sigma)  # the U-Net's fold cache filled first: its first call also computes the folded weights
+        for fn in (den, traced):
+            with FlopCounterMode(display=False) as counter:
+                fn(x, sigma)
+            counts.append(counter.get_total_flops())
+        assert counts[0] == counts[1] > 0 and traced.num_traced == 0
+        x2, s2 = torch.randn(4, 7, 6, generator=generator), torch.rand(4, generator=generator) * 5
+        assert torch.equal(traced(x2, s2), den(x2, s2)) and traced.num_traced == 1
+
+
 def test_copies_of_a_module_start_without_traces():
     den = _denoiser()
     first = sampling_denoiser(den, min_batch=1)

@@ -2,8 +2,8 @@
 
 A sampling round calls the denoiser ``2N - 1`` times on batches of the same shape with the same
 weights. On a CPU the width-16 U-Net's forward is about 150 small ops, and the Python around
-them (module calls, the fold cache's checks, argument parsing) costs about as much as a sixth of
-the forward. :class:`SamplingDenoiser` records the forward once with ``torch.jit.trace`` for the
+them (module calls, the fold cache's checks, argument parsing) is a fixed cost per call: about an
+eighth of a forward of 500 trajectories here, half that at 1000. :class:`SamplingDenoiser` records the forward once with ``torch.jit.trace`` for the
 batch's shapes and replays the recorded ops; outputs are bit-equal to the module's
 (``tests/test_traced.py``). With two shards on two threads the replay also holds the GIL far less.
 
@@ -14,8 +14,9 @@ A trace is only valid for what it recorded, so one is kept per
   U-Net's own fold cache too: the folded weights enter the trace as constants);
 * input shapes, dtypes and devices, and which of ``cond`` / ``cond_mask`` are given;
 
-and the module itself is called instead when autograd is on, in inference mode, for a ``sigma``
-that is not a tensor, or for batches under ``min_batch`` (a trace costs about two forwards to
+and the module itself is called instead when autograd is on, in inference mode, under a
+dispatch or function mode (``FlopCounterMode`` counts the module's ops), for a ``sigma`` that is
+not a tensor, or for batches under ``min_batch`` (a trace costs about two forwards to
 record, which a small batch does not win back). ``torch.jit.optimized_execution(False)`` replays
 the recorded graph as it is, with no graph-level rewrites.
 """
@@ -40,6 +41,15 @@ def weights_signature(module: nn.Module) -> tuple | None:
         return tuple((t.data_ptr(), t._version) for t in itertools.chain(module.parameters(), module.buffers()))
     except RuntimeError:
         return None
+
+
+def _intercepted() -> bool:
+    """Whether something sits between Python and the kernels: a ``TorchDispatchMode`` (e.g.
+    ``FlopCounterMode``, which sees no op of a replayed trace, and under which a trace would record
+    the mode's results as constants), a ``TorchFunctionMode``, a trace or a ``torch.compile``."""
+    return (torch.utils._python_dispatch._get_current_dispatch_mode() is not None
+            or torch._C._is_torch_function_mode_enabled() or torch.jit.is_tracing()
+            or torch.compiler.is_compiling())
 
 
 def _spec(t: torch.Tensor | None):
@@ -70,7 +80,7 @@ class SamplingDenoiser:
 
     def _eager(self, x, sigma, cond, cond_mask) -> bool:
         return (torch.is_grad_enabled() or torch.is_inference_mode_enabled() or not isinstance(sigma, torch.Tensor)
-                or x.shape[0] < self.min_batch)
+                or x.shape[0] < self.min_batch or _intercepted())
 
     def __call__(self, x, sigma, cond=None, cond_mask=None) -> torch.Tensor:
         if self._eager(x, sigma, cond, cond_mask):
