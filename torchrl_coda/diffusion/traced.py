@@ -3,9 +3,10 @@
 A sampling round calls the denoiser ``2N - 1`` times on batches of the same shape with the same
 weights. On a CPU the width-16 U-Net's forward is about 150 small ops, and the Python around
 them (module calls, the fold cache's checks, argument parsing) is a fixed cost per call: about an
-eighth of a forward of 500 trajectories here, half that at 1000. :class:`SamplingDenoiser` records the forward once with ``torch.jit.trace`` for the
-batch's shapes and replays the recorded ops; outputs are bit-equal to the module's
-(``tests/test_traced.py``). With two shards on two threads the replay also holds the GIL far less.
+eighth of a forward of 500 trajectories here, half that at 1000. :class:`SamplingDenoiser`
+records the forward once with ``torch.jit.trace`` for the batch's shapes and replays the recorded
+ops; outputs are bit-equal to the module's (``tests/test_traced.py``). With two shards on two
+threads the replay also holds the GIL far less (``benchmarks/sampler.py --threads 2``: 1.11x).
 
 A trace is only valid for what it recorded, so one is kept per
 
@@ -18,7 +19,9 @@ and the module itself is called instead when autograd is on, in inference mode, 
 dispatch or function mode (``FlopCounterMode`` counts the module's ops), for a ``sigma`` that is
 not a tensor, or for batches under ``min_batch`` (a trace costs about two forwards to
 record, which a small batch does not win back). ``torch.jit.optimized_execution(False)`` replays
-the recorded graph as it is, with no graph-level rewrites.
+the recorded graph as it is, with no graph-level rewrites. ``torch.jit.trace`` is deprecated in
+torch 2.13 (in favour of ``torch.compile``, whose minute of compilation a sampling round does not
+win back); ``DiffusionConfig(trace_sampling=False)`` calls the module throughout.
 """
 
 from __future__ import annotations
