@@ -313,10 +313,14 @@ def fit_distributed(
                          "with no process group (or a world of one), or one thread per rank")
     params = [p for p in model.denoiser.parameters() if p.requires_grad]
 
-    def shard_gradients(j: int, forward=forward) -> tuple[float, tuple]:
-        """Shard ``j``'s loss ``L_j`` and the gradients of ``L_j / k`` (on its own thread)."""
+    def shard_loss(j: int, forward=forward) -> torch.Tensor:
+        """Shard ``j``'s loss ``L_j``: its windows, noise levels and noise from its own stream."""
         x, cond, mask = model._draw_batch(condition, gens[j], b)
-        loss = edm_loss(forward, x, model.config.loss, cond=cond, cond_mask=mask, generator=gens[j])
+        return edm_loss(forward, x, model.config.loss, cond=cond, cond_mask=mask, generator=gens[j])
+
+    def shard_gradients(j: int) -> tuple[float, tuple]:
+        """``L_j`` and the gradients of ``L_j / k`` (on a thread of its own)."""
+        loss = shard_loss(j)
         return float(loss.detach()), torch.autograd.grad(loss / k, params, allow_unused=True)
 
     check_threads_device(threads, model.device)
@@ -334,17 +338,17 @@ def fit_distributed(
             if threads > 1:  # the shards side by side; their gradients summed in shard order, as
                 # the loop's backward passes accumulate them (bit-equal to it at one intra-op thread)
                 results = map_shards(shard_gradients, range(k), threads, model.device)
-                for i, p in enumerate(params):
-                    parts = [r[1][i] for r in results if r[1][i] is not None]
-                    p.grad = None if not parts else parts[0] if len(parts) == 1 else sum(parts[1:], parts[0])
+                for p, *grads in zip(params, *(r[1] for r in results)):
+                    grads = [g for g in grads if g is not None]
+                    p.grad = sum(grads[1:], grads[0]) if grads else None
                 local = sum((r[0] for r in results), 0.0)
-            for j, g in enumerate(gens if threads == 1 else ()):
-                x, cond, mask = model._draw_batch(condition, g, b)
-                sync = ddp is None or j == k - 1
-                with contextlib.nullcontext() if sync else ddp.no_sync():
-                    loss = edm_loss(forward, x, model.config.loss, cond=cond, cond_mask=mask, generator=g)
-                    (loss / k if k > 1 else loss).backward()
-                local += float(loss.detach())
+            else:
+                for j in range(k):
+                    sync = ddp is None or j == k - 1  # DDP reduces the gradients once, after the last shard
+                    with contextlib.nullcontext() if sync else ddp.no_sync():
+                        loss = shard_loss(j)
+                        (loss / k if k > 1 else loss).backward()
+                    local += float(loss.detach())
             if model.config.grad_clip is not None:
                 torch.nn.utils.clip_grad_norm_(model.denoiser.parameters(), model.config.grad_clip)
             model.optimizer.step()

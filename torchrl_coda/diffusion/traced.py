@@ -77,16 +77,12 @@ class SamplingDenoiser:
         self._lock = threading.Lock()
         self.num_traced = 0  # traces recorded so far (for tests and benchmarks)
 
-    @property
-    def sigma_data(self):
-        return self.module.sigma_data
-
-    def _eager(self, x, sigma, cond, cond_mask) -> bool:
+    def _eager(self, x, sigma) -> bool:
         return (torch.is_grad_enabled() or torch.is_inference_mode_enabled() or not isinstance(sigma, torch.Tensor)
                 or x.shape[0] < self.min_batch or _intercepted())
 
     def __call__(self, x, sigma, cond=None, cond_mask=None) -> torch.Tensor:
-        if self._eager(x, sigma, cond, cond_mask):
+        if self._eager(x, sigma):
             return self.module(x, sigma, cond, cond_mask)
         signature = weights_signature(self.module)
         if signature is None:
