@@ -9,7 +9,10 @@ times, in one process, with the rows' repeats interleaved (one round = every row
 * ``bare_reference``   - the same with the *reference network*: today's U-Net as it was before the
                          fast forward, frozen in ``benchmarks/reference_unet.py`` (same weights);
 * ``unguided``         - ``TrajectoryDiffusion.sample_channels`` (sampler + network + inverse
-                         normaliser: what a user calls);
+                         normaliser: what a user calls; the network replayed from a trace,
+                         ``torchrl_coda/diffusion/traced.py``);
+* ``unguided_untraced`` - the same with ``DiffusionConfig(trace_sampling=False)`` (every network
+                         call through the module);
 * ``guided``           - the same with CODA policy guidance through the paper's actor (per-agent
                          Linear 64 -> GRU 64 -> Linear -> tanh, :class:`GRUActor`, scale 0.6);
 * ``k_diffusion``      - k-diffusion's ``sample_heun`` driving the reference network with the same
@@ -29,7 +32,8 @@ thread each (``DistributedConfig(num_shards=S, shard_threads=S)``), against the 
 threads of the rows above (compare at ``S = T``):
 
 * ``unguided_shards`` / ``guided_shards`` - ``sample_channels_distributed`` of the ``n``
-                         trajectories, unguided and guided;
+                         trajectories, unguided and guided (``unguided_shards_untraced``: without
+                         the trace);
 * ``fit_shards_loop`` / ``fit_shards_threads`` - 5 steps of ``TrajectoryDiffusion.fit`` (Adam
                          and EMA included) on a global batch of ``n`` windows in ``T`` shards,
                          the shards one after the other at ``T`` intra-op threads, then on threads.
@@ -59,6 +63,8 @@ benchmark batch (the two networks compute the same function).
 from __future__ import annotations
 
 import argparse
+import copy
+import dataclasses
 import datetime
 import importlib
 import importlib.abc
@@ -257,8 +263,11 @@ def main() -> dict:
     def stream():  # the noise drawn on the model's device (a CPU stream would dominate a GPU run)
         return torch.Generator(device=device).manual_seed(0)
 
-    def unguided():
-        model.sample_channels(n, generator=stream())
+    untraced = copy.deepcopy(model)  # the same weights, every denoiser call through the module
+    untraced.config = dataclasses.replace(model.config, trace_sampling=False)
+
+    def unguided(m=model):
+        m.sample_channels(n, generator=stream())
 
     def guided():
         model.sample_channels(n, guidance=guidance, generator=stream())
@@ -269,7 +278,8 @@ def main() -> dict:
         kds.sample_heun(ref, latents, sigmas32, s_churn=s.S_churn, s_tmin=s.S_min, s_tmax=s.S_max,
                         s_noise=s.S_noise, disable=True)
 
-    rows = {"bare": bare(net), "bare_reference": bare(ref), "unguided": unguided, "guided": guided,
+    rows = {"bare": bare(net), "bare_reference": bare(ref), "unguided": unguided,
+            "unguided_untraced": lambda: unguided(untraced), "guided": guided,
             "fit_steps": fit_steps(trainee), "fit_steps_reference": fit_steps(trainee_ref)}
     if kds is not None:
         rows["k_diffusion"] = k_diffusion
@@ -280,6 +290,7 @@ def main() -> dict:
         rows["unguided_shards"] = lambda: sample_channels_distributed(model, n, seed=0, config=on_threads)
         rows["guided_shards"] = lambda: sample_channels_distributed(model, n, seed=0, config=on_threads,
                                                                     guidance=guidance)
+        rows["unguided_shards_untraced"] = lambda: sample_channels_distributed(untraced, n, seed=0, config=on_threads)
         fitter = TrajectoryDiffusion(layout, DiffusionConfig(horizon=args.horizon, batch_size=n - n % shards),
                                      device=device, seed=0)
         fitter.denoiser.load_state_dict(trainee.state_dict())
@@ -306,6 +317,7 @@ def main() -> dict:
     floor_flops["bare"] = floor_flops["bare_reference"] = floor_flops["k_diffusion"] = floor_flops["unguided"]
     floor_flops["fit_steps"] = floor_flops["fit_steps_reference"] = flops["fit_step_reference"] * FIT_STEPS
     floor_flops["unguided_shards"], floor_flops["guided_shards"] = floor_flops["unguided"], floor_flops["guided"]
+    floor_flops["unguided_untraced"] = floor_flops["unguided_shards_untraced"] = floor_flops["unguided"]
     floor_flops["fit_shards_loop"] = floor_flops["fit_shards_threads"] = floor_flops["fit_steps"]  # + Adam, EMA
 
     def med(values):
@@ -330,6 +342,7 @@ def main() -> dict:
         "bare_reference_over_floor": over_floor["bare_reference"],
         "bare_reference_over_bare": per_repeat_ratio("bare_reference", "bare"),
         "unguided_over_bare": per_repeat_ratio("unguided", "bare"),
+        "untraced_over_traced": per_repeat_ratio("unguided_untraced", "unguided"),
         "fit_steps_reference_over_fit_steps": per_repeat_ratio("fit_steps_reference", "fit_steps"),
         "guided_over_unguided": per_repeat_ratio("guided", "unguided"),
         "floor_guided_over_floor_unguided": floor_ratio,
@@ -344,6 +357,7 @@ def main() -> dict:
         ratios["guided_shards_over_floor"] = over_floor["guided_shards"]
         ratios["unguided_over_unguided_shards"] = per_repeat_ratio("unguided", "unguided_shards")
         ratios["guided_over_guided_shards"] = per_repeat_ratio("guided", "guided_shards")
+        ratios["shards_untraced_over_traced"] = per_repeat_ratio("unguided_shards_untraced", "unguided_shards")
         ratios["fit_shards_loop_over_fit_shards_threads"] = per_repeat_ratio("fit_shards_loop", "fit_shards_threads")
         ratios["guided_shards_over_unguided_shards_over_floor_ratio"] = {
             cl: v / floor_ratio for cl, v in per_repeat_ratio("guided_shards", "unguided_shards").items()}

@@ -72,7 +72,8 @@ def test_sampler_benchmark_quick(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     r = json.loads(out.read_text())
     rows = {"bare", "bare_reference", "unguided", "guided", "fit_steps", "fit_steps_reference",
-            "unguided_shards", "guided_shards", "fit_shards_loop", "fit_shards_threads"}
+            "unguided_shards", "guided_shards", "fit_shards_loop", "fit_shards_threads",
+            "unguided_untraced", "unguided_shards_untraced"}
     assert rows <= set(r["all_seconds"]) and r["shape"]["shards_on_threads"] == 2
     assert {"unguided_shards_over_floor", "unguided_over_unguided_shards"} <= set(r["ratios"])
     has_kd = "k_diffusion" in r["all_seconds"]

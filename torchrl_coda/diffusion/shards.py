@@ -43,8 +43,8 @@ def shard_sizes(n: int, num_shards: int) -> list[int]:
 def one_intra_op_thread():
     """PyTorch's intra-op thread count set to 1 for the block, then restored.
 
-    A thread started inside the block takes one intra-op thread for its whole life (PyTorch
-    initialises a thread's OpenMP team size on its first parallel op, from the global count).
+    Threads started inside the block (:func:`map_shards`'s) take that count when they first run a
+    parallel op; the block restores the caller's count once they are joined.
     """
     previous = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -66,7 +66,7 @@ def map_shards(fn: Callable, shards, threads: int = 1, device: torch.device | st
 
     Each thread has one intra-op thread (:func:`one_intra_op_thread`), so ``W`` shards on ``W``
     cores run side by side instead of splitting every small op ``W`` ways: with the paper's
-    width-16 U-Net on 2 idle cores, two shards on two threads sample 1.11x and fit 1.09x faster
+    width-16 U-Net on 2 idle cores, two shards on two threads sample 1.11x and fit 1.11x faster
     than the same work on two intra-op threads (``benchmarks/sampler.py --threads 2``, 1000
     trajectories / windows). PyTorch releases the GIL inside its ops, and
     each shard is the same computation with its own generator as when run alone with one

@@ -2,11 +2,12 @@
 
 A sampling round calls the denoiser ``2N - 1`` times on batches of the same shape with the same
 weights. On a CPU the width-16 U-Net's forward is about 150 small ops, and the Python around
-them (module calls, the fold cache's checks, argument parsing) is a fixed cost per call: about an
-eighth of a forward of 500 trajectories here, half that at 1000. :class:`SamplingDenoiser`
+them (module calls, the fold cache's checks, argument parsing) is a fixed cost per call, so
+it weighs more the smaller the batch. :class:`SamplingDenoiser`
 records the forward once with ``torch.jit.trace`` for the batch's shapes and replays the recorded
-ops; outputs are bit-equal to the module's (``tests/test_traced.py``). With two shards on two
-threads the replay also holds the GIL far less (``benchmarks/sampler.py --threads 2``: 1.11x).
+ops; outputs are bit-equal to the module's (``tests/test_traced.py``). ``benchmarks/sampler.py``
+times both: at n = 1000 the traced sampler is 1.04x faster on one thread, 1.09x as two shards on
+two threads.
 
 A trace is only valid for what it recorded, so one is kept per
 
