@@ -182,6 +182,27 @@ def timed(fn, sync) -> dict:
     return {"wall": time.perf_counter() - t, "cpu": time.process_time() - c}
 
 
+def benchmark_model(n: int, horizon: int, device: torch.device):
+    """``(layout, config, model)``: the benchmark's 2HalfCheetah-shaped ``TrajectoryDiffusion``.
+
+    Paper defaults (width 16, 2 levels, N = 40), ``sample_batch_size = n``. Untrained, but its
+    weights are perturbed (seeded) so that the zero-initialised output layer is not zero, and its
+    normaliser is fitted on stand-in data (actions in bounds).
+    """
+    layout = TrajectoryLayout(n_agents=2, obs_dim=12, action_dim=3, state_dim=17)
+    config = DiffusionConfig(horizon=horizon, sample_batch_size=n)
+    model = TrajectoryDiffusion(layout, config, device=device, seed=0).eval()
+    with torch.no_grad():
+        gen = torch.Generator().manual_seed(1)
+        for param in model.ema.module.parameters():
+            param.add_(0.05 * torch.randn(param.shape, generator=gen).to(device))
+    fake = torch.randn(20_000, layout.num_channels)
+    fake[:, layout.action_channels] = torch.rand(20_000, 6) * 2 - 1
+    fake[:, -1] = 0.0
+    model.normalizer.fit(fake.to(device))
+    return layout, config, model
+
+
 def main() -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--n", type=int, default=1000, help="trajectories per run")
@@ -199,17 +220,7 @@ def main() -> dict:
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     load_before = os.getloadavg()
 
-    layout = TrajectoryLayout(n_agents=2, obs_dim=12, action_dim=3, state_dim=17)
-    config = DiffusionConfig(horizon=args.horizon, sample_batch_size=args.n)  # paper: width 16, 2 levels, N = 40
-    model = TrajectoryDiffusion(layout, config, device=device, seed=0).eval()
-    with torch.no_grad():  # untrained, but the output layer must not be zero
-        gen = torch.Generator().manual_seed(1)
-        for param in model.ema.module.parameters():
-            param.add_(0.05 * torch.randn(param.shape, generator=gen).to(device))
-    fake = torch.randn(20_000, layout.num_channels)  # a normaliser fitted on stand-in data
-    fake[:, layout.action_channels] = torch.rand(20_000, 6) * 2 - 1
-    fake[:, -1] = 0.0
-    model.normalizer.fit(fake.to(device))
+    layout, config, model = benchmark_model(args.n, args.horizon, device)
     actor = GRUActor(GRUActorConfig(n_agents=2, obs_dim=12, action_dim=3)).to(device)
     guidance = PolicyGuidance(actor, scale=0.6)
     kds, kd_note = import_k_diffusion_sampling()

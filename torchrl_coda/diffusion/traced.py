@@ -21,8 +21,9 @@ dispatch or function mode (``FlopCounterMode`` counts the module's ops), for a `
 not a tensor, or for batches under ``min_batch`` (a trace costs about two forwards to
 record, which a small batch does not win back). ``torch.jit.optimized_execution(False)`` replays
 the recorded graph as it is, with no graph-level rewrites. ``torch.jit.trace`` is deprecated in
-torch 2.13 (in favour of ``torch.compile``, whose minute of compilation a sampling round does not
-win back); ``DiffusionConfig(trace_sampling=False)`` calls the module throughout.
+torch 2.13 (in favour of ``torch.compile``, which compiles this network in about 20 s and runs it
+no faster: ``benchmarks/forward_bound.py --compile``); ``DiffusionConfig(trace_sampling=False)``
+calls the module throughout.
 """
 
 from __future__ import annotations
@@ -104,8 +105,8 @@ class SamplingDenoiser:
         forward = _Positional(self.module, has_cond, has_mask)  # (its weights stay parameters of the trace)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", torch.jit.TracerWarning)
-            # torch.jit.trace is deprecated in favour of torch.compile / torch.export, whose compile
-            # times (a minute here) a sampling round does not win back; pyproject pins torch < 2.14
+            # torch.jit.trace is deprecated in favour of torch.compile / torch.export; compiling
+            # gains nothing on this network (module docstring); pyproject pins torch < 2.14
             warnings.filterwarnings("ignore", message=r".*torch\.jit\.trace.* is deprecated", category=DeprecationWarning)
             forward(*args)  # fills the U-Net's fold cache, so its folded weights enter the trace as constants
             fn = torch.jit.trace(forward, args, check_trace=False)
