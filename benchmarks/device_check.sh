@@ -5,7 +5,8 @@
 #   gpu.txt                 the card, its memory and driver (nvidia-smi)
 #   test_cuda.txt           python -m pytest tests/test_cuda.py (the pipeline on CUDA vs the CPU)
 #   sampler_cuda_65536.json guided / unguided trajectories per second at n = 65,536 (target >= 100k/s
-#   sampler_cuda_65536.txt  guided on one H100), k-diffusion + reference network beside ours
+#   sampler_cuda_65536.txt  guided on one H100), k-diffusion + reference network beside ours, and
+#                           the same with DiffusionConfig(autocast="bfloat16") (rows *_bf16)
 #   sampler_cuda_1000.json  the CPU benchmark's shape (n = 1000) on the GPU
 #   suite.txt               the whole test suite on that machine (CPU tests and the CUDA ones)
 #
@@ -34,7 +35,7 @@ $PY -c "import torch, torchrl, tensordict; print('torch', torch.__version__, 'to
  'tensordict', tensordict.__version__, 'cuda', torch.cuda.is_available())" | tee -a "$OUT/gpu.txt"
 
 $PY -m pytest -q -p no:cacheprovider tests/test_cuda.py 2>&1 | tee "$OUT/test_cuda.txt"
-$PY benchmarks/sampler.py --device cuda --n 65536 --repeats 3 --out "$OUT/sampler_cuda_65536.json" 2>&1 \
+$PY benchmarks/sampler.py --device cuda --n 65536 --repeats 3 --autocast bfloat16 --out "$OUT/sampler_cuda_65536.json" 2>&1 \
     | tee "$OUT/sampler_cuda_65536.txt"
 $PY benchmarks/sampler.py --device cuda --n 1000 --repeats 5 --out "$OUT/sampler_cuda_1000.json" 2>&1 | tail -25
 timeout 240 $PY -m pytest -q -p no:cacheprovider tests 2>&1 | tail -40 > "$OUT/suite.txt"

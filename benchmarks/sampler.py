@@ -22,6 +22,10 @@ times, in one process, with the rows' repeats interleaved (one round = every row
                          ``pip install --no-deps k-diffusion==0.1.1``; its optional imports that this
                          benchmark never uses - torchvision, scipy, einops, ... - are stubbed for the
                          import only when absent);
+* ``unguided_bf16`` / ``guided_bf16`` (with ``--autocast bfloat16``) - the same as ``unguided`` /
+                         ``guided`` with ``DiffusionConfig(autocast="bfloat16")``: the network's
+                         forwards under ``torch.autocast`` (untraced; set against the fp32 floor).
+                         The JSON adds how far its samples lie from fp32's for the same noise;
 * ``fit_steps`` / ``fit_steps_reference`` - 5 EDM-loss forward + backward passes on a batch of
                          ``n`` windows (the paper's training batch is 1000), fast and reference
                          network (no optimiser step: the network's share of a fit step).
@@ -212,6 +216,8 @@ def main() -> dict:
     p.add_argument("--shards", type=int, default=None,
                    help="shards on threads for the *_shards rows (default: --threads; 1: no such rows)")
     p.add_argument("--device", default="cpu", help="cpu or cuda")
+    p.add_argument("--autocast", default=None, choices=["bfloat16"],
+                   help="also time unguided/guided sampling with DiffusionConfig(autocast=...) (rows *_bf16)")
     p.add_argument("--out", default="benchmarks/results/sampler.json")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
@@ -276,6 +282,10 @@ def main() -> dict:
 
     untraced = copy.deepcopy(model)  # the same weights, every denoiser call through the module
     untraced.config = dataclasses.replace(model.config, trace_sampling=False)
+    mixed = None
+    if args.autocast:  # the same weights, the network's forwards under torch.autocast
+        mixed = copy.deepcopy(model)
+        mixed.config = dataclasses.replace(model.config, autocast=args.autocast)
 
     def unguided(m=model):
         m.sample_channels(n, generator=stream())
@@ -294,6 +304,9 @@ def main() -> dict:
             "fit_steps": fit_steps(trainee), "fit_steps_reference": fit_steps(trainee_ref)}
     if kds is not None:
         rows["k_diffusion"] = k_diffusion
+    if mixed is not None:
+        rows["unguided_bf16"] = lambda: unguided(mixed)
+        rows["guided_bf16"] = lambda: mixed.sample_channels(n, guidance=guidance, generator=stream())
     shards = args.shards or torch.get_num_threads()
     if shards > 1 and device.type == "cpu":  # the same work as S shards on S threads of one intra-op thread
         on_threads = DistributedConfig(seed=0, num_shards=shards, shard_threads=shards)
@@ -330,6 +343,7 @@ def main() -> dict:
     floor_flops["unguided_shards"], floor_flops["guided_shards"] = floor_flops["unguided"], floor_flops["guided"]
     floor_flops["unguided_untraced"] = floor_flops["unguided_shards_untraced"] = floor_flops["unguided"]
     floor_flops["fit_shards_loop"] = floor_flops["fit_shards_threads"] = floor_flops["fit_steps"]  # + Adam, EMA
+    floor_flops["unguided_bf16"], floor_flops["guided_bf16"] = floor_flops["unguided"], floor_flops["guided"]  # fp32 floors
 
     def med(values):
         return statistics.median(values)
@@ -363,6 +377,17 @@ def main() -> dict:
     if "k_diffusion" in times:
         ratios["k_diffusion_over_unguided"] = per_repeat_ratio("k_diffusion", "unguided")
         ratios["k_diffusion_over_floor"] = over_floor["k_diffusion"]
+    if mixed is not None:  # > 1: bfloat16 is faster; its samples against fp32's for the same noise
+        ratios["unguided_over_unguided_bf16"] = per_repeat_ratio("unguided", "unguided_bf16")
+        ratios["guided_over_guided_bf16"] = per_repeat_ratio("guided", "guided_bf16")
+        if "k_diffusion" in times:
+            ratios["k_diffusion_over_unguided_bf16"] = per_repeat_ratio("k_diffusion", "unguided_bf16")
+        with torch.no_grad():
+            a32 = model.sample_channels(n, generator=stream(), normalized=True)
+            a16 = mixed.sample_channels(n, generator=stream(), normalized=True)
+        bf16_vs_fp32 = {"max_abs_diff_normalised": float((a16 - a32).abs().max()),
+                        "max_abs_diff_channel_mean": float((a16.mean((0, 2)) - a32.mean((0, 2))).abs().max()),
+                        "max_abs_diff_channel_std": float((a16.std((0, 2)) - a32.std((0, 2))).abs().max())}
     if "unguided_shards" in times:
         ratios["unguided_shards_over_floor"] = over_floor["unguided_shards"]
         ratios["guided_shards_over_floor"] = over_floor["guided_shards"]
@@ -386,7 +411,9 @@ def main() -> dict:
                   "k_diffusion": kd_note,
                   "timing": "rows interleaved per round; an fp32 matmul rate (1024^2 CPU, 8192^2 GPU) measured before "
                             "every round at the same thread count; medians over rounds",
-                  "max_abs_diff_network_vs_reference": max_diff},
+                  "max_abs_diff_network_vs_reference": max_diff,
+                  "autocast": args.autocast,
+                  "bf16_vs_fp32_samples": bf16_vs_fp32 if mixed is not None else None},
         "shape": {"n": n, "channels": c, "horizon": h, "sampler_steps": s.num_steps, "network_calls": calls,
                   "guided_steps": guided_steps, "shards_on_threads": shards if "unguided_shards" in times else None,
                   "unet_dim": config.unet.dim,
@@ -399,7 +426,8 @@ def main() -> dict:
         "matmul_flops_per_s": rate,
         "seconds": seconds,
         "trajectories_per_s": {k: n / v["wall"] for k, v in seconds.items()
-                               if k in ("unguided", "guided", "k_diffusion", "unguided_shards", "guided_shards")},
+                               if k in ("unguided", "guided", "k_diffusion", "unguided_shards", "guided_shards",
+                                        "unguided_bf16", "guided_bf16")},
         "compute_floor_seconds": {k: {cl: v / rate[cl] for cl in clocks} for k, v in floor_flops.items()},
         "ratios": ratios,
         "targets": TARGETS,

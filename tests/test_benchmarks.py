@@ -65,15 +65,14 @@ def test_sampler_benchmark_quick(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(  # --shards 2: the rows of 2 shards on 2 threads are timed too
         [sys.executable, str(REPO / "benchmarks" / "sampler.py"), "--threads", "1", "--shards", "2", "--n", "8",
-         "--repeats", "2",
-         "--out", str(out)],
+         "--repeats", "2", "--autocast", "bfloat16", "--out", str(out)],
         cwd=REPO, env=env, capture_output=True, text=True, timeout=180,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     r = json.loads(out.read_text())
     rows = {"bare", "bare_reference", "unguided", "guided", "fit_steps", "fit_steps_reference",
             "unguided_shards", "guided_shards", "fit_shards_loop", "fit_shards_threads",
-            "unguided_untraced", "unguided_shards_untraced"}
+            "unguided_untraced", "unguided_shards_untraced", "unguided_bf16", "guided_bf16"}
     assert rows <= set(r["all_seconds"]) and r["shape"]["shards_on_threads"] == 2
     assert {"unguided_shards_over_floor", "unguided_over_unguided_shards"} <= set(r["ratios"])
     has_kd = "k_diffusion" in r["all_seconds"]
@@ -88,6 +87,9 @@ def test_sampler_benchmark_quick(tmp_path):
     assert abs(r["flops_per_fit_step_fast_network_counted"] / r["flops_per_fit_step"] - 1) < 0.01
     assert r["notes"]["max_abs_diff_network_vs_reference"] < 1e-4
     assert r["shape"]["network_calls"] == 79 and r["shape"]["channels"] == 49
+    assert r["notes"]["autocast"] == "bfloat16" and "unguided_over_unguided_bf16" in r["ratios"]
+    close = r["notes"]["bf16_vs_fp32_samples"]  # bfloat16 forwards, the same noise: close samples
+    assert 0 < close["max_abs_diff_normalised"] < 0.5 and close["max_abs_diff_channel_mean"] < 0.1
 
 
 def test_forward_bound_benchmark_quick(tmp_path):

@@ -84,6 +84,22 @@ def test_fit_on_cuda_follows_the_cpu_fit(tmp_path):
     torch.testing.assert_close(torch.tensor(lb), torch.tensor(la), rtol=1e-3, atol=1e-4)
 
 
+def test_bf16_autocast_on_cuda_matches_fp32_moments_and_fits(tmp_path):
+    """``DiffusionConfig.autocast="bfloat16"`` on CUDA: bf16 forwards, fp32 samples close to fp32's."""
+    import dataclasses
+
+    gpu, data = mamujoco_model()
+    gpu = _on_cuda(gpu, tmp_path)
+    bf16 = TrajectoryDiffusion.load(tmp_path / "m.pt", device=CUDA)
+    bf16.config = dataclasses.replace(bf16.config, autocast="bfloat16")
+    a, b = (m.sample_channels(2048, generator=torch.Generator().manual_seed(3), normalized=True) for m in (gpu, bf16))
+    assert b.dtype == torch.float32 and b.device.type == "cuda" and not torch.equal(a, b)
+    torch.testing.assert_close(b.mean((0, 2)), a.mean((0, 2)), rtol=0, atol=0.02)
+    torch.testing.assert_close(b.std((0, 2)), a.std((0, 2)), rtol=0.02, atol=0.01)
+    losses = bf16.fit(data, steps=5, generator=torch.Generator().manual_seed(4), progress=False)
+    assert all(torch.isfinite(torch.tensor(losses))) and next(bf16.denoiser.parameters()).dtype == torch.float32
+
+
 def test_sharded_generation_on_cuda_is_deterministic(tmp_path):
     gpu = _on_cuda(mamujoco_model()[0], tmp_path)
     cfg = DistributedConfig(num_shards=2, generator_device="cuda")

@@ -1,5 +1,8 @@
 """TrajectoryDiffusion end to end on a 2-D mixture: fit, sample, guide, condition, save/load."""
 
+import copy
+import dataclasses
+
 import pytest
 import torch
 from tensordict.nn import TensorDictModule
@@ -109,6 +112,29 @@ def test_guidance_raises_policy_likelihood_with_scale(trained, kind):
         assert torch.isfinite(s["agent", "action"]).all()
         lls.append(gaussian_loglik(s, target))
     assert all(b > a for a, b in zip(lls, lls[1:])), lls
+
+
+def test_bf16_autocast_matches_fp32_in_moments_and_guided_likelihood(trained):
+    model, *_ = trained
+    bf16 = copy.deepcopy(model)
+    bf16.config = dataclasses.replace(model.config, autocast="bfloat16")
+    a32, a16 = (m.sample(3000, generator=torch.Generator().manual_seed(1))["agent", "action"][:, 0, :, 0]
+                for m in (model, bf16))
+    assert a16.dtype == torch.float32 and not torch.equal(a32, a16)  # another path, same distribution
+    assert torch.allclose(a16.mean(0), a32.mean(0), atol=0.01)
+    assert torch.allclose(a16.std(0), a32.std(0), atol=0.01)
+    assert (a16[:, 0] * a16[:, 1]).mean().item() == pytest.approx((a32[:, 0] * a32[:, 1]).mean().item(), abs=0.005)
+    target = [0.5, -0.5]
+    ll = {}
+    for name, m in (("fp32", model), ("bf16", bf16)):
+        for lam in (0.0, 0.05):
+            s = m.sample(1500, guidance=PolicyGuidance(deterministic_policy(target), scale=lam),
+                         generator=torch.Generator().manual_seed(6))
+            ll[name, lam] = gaussian_loglik(s, target)
+    # guidance moves bf16 samples as it moves fp32 ones (a 0.02 gain; the precisions differ by < 0.003)
+    for lam in (0.0, 0.05):
+        assert ll["bf16", lam] == pytest.approx(ll["fp32", lam], abs=0.003), ll
+    assert ll["bf16", 0.05] - ll["bf16", 0.0] > 0.01, ll
 
 
 def test_guidance_is_stateless_and_keeps_policy_mode(trained):

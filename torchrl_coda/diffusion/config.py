@@ -6,6 +6,7 @@ import dataclasses
 from dataclasses import dataclass, field
 
 from torchrl_coda.diffusion.loss import EDMLossConfig
+from torchrl_coda.diffusion.precision import check_autocast
 from torchrl_coda.diffusion.sampler import HeunSamplerConfig
 from torchrl_coda.diffusion.unet1d import UNet1DConfig
 
@@ -32,6 +33,11 @@ class DiffusionConfig:
             ``trace_min_batch`` trajectories or more (bit-equal outputs, less Python per call;
             :mod:`torchrl_coda.diffusion.traced`). ``False``: call the module.
         trace_min_batch: smallest traced batch (a trace costs about two forwards to record).
+        autocast: ``None`` (float32 throughout) or ``"bfloat16"``: the network's forwards in
+            sampling and fitting under ``torch.autocast`` with that dtype; weights, loss, sampler
+            state and guidance stay float32 (:mod:`torchrl_coda.diffusion.precision`). For GPUs
+            and CPUs with bfloat16 matrix units; slower than float32 on CPUs without them.
+            Sampling under autocast is not traced.
     """
 
     horizon: int = 20
@@ -49,6 +55,7 @@ class DiffusionConfig:
     sample_batch_size: int = 4096
     trace_sampling: bool = True
     trace_min_batch: int = 256
+    autocast: str | None = None
 
     def __post_init__(self):
         if self.horizon < 1:
@@ -57,6 +64,7 @@ class DiffusionConfig:
             raise ValueError(f"DiffusionConfig.cond_dropout must be in [0, 1), got {self.cond_dropout}")
         if self.sigma_data is not None and not self.sigma_data > 0:
             raise ValueError(f"DiffusionConfig.sigma_data must be > 0 or None, got {self.sigma_data}")
+        check_autocast(self.autocast)
         for name in ("lr", "batch_size", "sample_batch_size", "trace_min_batch"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"DiffusionConfig.{name} must be > 0, got {getattr(self, name)}")

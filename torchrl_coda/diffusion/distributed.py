@@ -77,6 +77,7 @@ from tqdm.auto import tqdm
 
 from torchrl_coda.checkpoint import atomic_save, install_deferring_handlers, load_checkpoint
 from torchrl_coda.diffusion.loss import edm_loss
+from torchrl_coda.diffusion.precision import network_autocast
 from torchrl_coda.diffusion.process_group import (  # noqa: F401 - re-exported: part of this module's API
     all_reduce_floats,
     any_rank,
@@ -316,7 +317,8 @@ def fit_distributed(
     def shard_loss(j: int, forward=forward) -> torch.Tensor:
         """Shard ``j``'s loss ``L_j``: its windows, noise levels and noise from its own stream."""
         x, cond, mask = model._draw_batch(condition, gens[j], b)
-        return edm_loss(forward, x, model.config.loss, cond=cond, cond_mask=mask, generator=gens[j])
+        with network_autocast(model.config.autocast, model.device):  # (thread-local: entered here)
+            return edm_loss(forward, x, model.config.loss, cond=cond, cond_mask=mask, generator=gens[j])
 
     def shard_gradients(j: int) -> tuple[float, tuple]:
         """``L_j`` and the gradients of ``L_j / k`` (on a thread of its own)."""

@@ -35,6 +35,7 @@ from torchrl_coda.diffusion.loss import edm_loss
 from torchrl_coda.diffusion.precond import EDMPrecond
 from torchrl_coda.diffusion.sampler import heun_sampler
 from torchrl_coda.diffusion.schedule import karras_sigmas
+from torchrl_coda.diffusion.precision import AutocastDenoiser, network_autocast
 from torchrl_coda.diffusion.traced import sampling_denoiser
 from torchrl_coda.diffusion.unet1d import TemporalUNet1D
 from torchrl_coda.checkpoint import atomic_save, install_deferring_handlers, load_checkpoint
@@ -394,8 +395,9 @@ class TrajectoryDiffusion(torch.nn.Module):
     def _train_step(self, condition: Condition | None, generator: torch.Generator | None) -> float:
         """One Adam step on a random batch of windows; returns the loss."""
         x, cond, mask = self._draw_batch(condition, generator)
-        loss = edm_loss(self.denoiser, x, self.config.loss, cond=cond, cond_mask=mask,
-                        generator=generator)
+        with network_autocast(self.config.autocast, self.device):  # None: a no-op
+            loss = edm_loss(self.denoiser, x, self.config.loss, cond=cond, cond_mask=mask,
+                            generator=generator)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if self.config.grad_clip is not None:
@@ -440,7 +442,9 @@ class TrajectoryDiffusion(torch.nn.Module):
         s = self.config.sampler
         sigmas = karras_sigmas(s.num_steps, s.sigma_min, s.sigma_max, s.rho)
         net = self.ema.module if use_ema else self.denoiser
-        if self.config.trace_sampling:  # the same ops replayed from a trace (bit-equal), see traced.py
+        if self.config.autocast is not None:  # bfloat16 forwards, float32 sampler state (precision.py)
+            net = AutocastDenoiser(net, self.config.autocast, self.device)
+        elif self.config.trace_sampling:  # the same ops replayed from a trace (bit-equal), see traced.py
             net = sampling_denoiser(net, self.config.trace_min_batch)
         hook = guidance.step_hook(self.layout, self.normalizer) if guidance is not None else None
         out = []

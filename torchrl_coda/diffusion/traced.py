@@ -17,7 +17,8 @@ A trace is only valid for what it recorded, so one is kept per
 * input shapes, dtypes and devices, and which of ``cond`` / ``cond_mask`` are given;
 
 and the module itself is called instead when autograd is on, in inference mode, under a
-dispatch or function mode (``FlopCounterMode`` counts the module's ops), for a ``sigma`` that is
+dispatch or function mode (``FlopCounterMode`` counts the module's ops), under ``torch.autocast``
+(``DiffusionConfig.autocast``), for a ``sigma`` that is
 not a tensor, or for batches under ``min_batch`` (a trace costs about two forwards to
 record, which a small batch does not win back). ``torch.jit.optimized_execution(False)`` replays
 the recorded graph as it is, with no graph-level rewrites. ``torch.jit.trace`` is deprecated in
@@ -51,10 +52,12 @@ def weights_signature(module: nn.Module) -> tuple | None:
 def _intercepted() -> bool:
     """Whether something sits between Python and the kernels: a ``TorchDispatchMode`` (e.g.
     ``FlopCounterMode``, which sees no op of a replayed trace, and under which a trace would record
-    the mode's results as constants), a ``TorchFunctionMode``, a trace or a ``torch.compile``."""
+    the mode's results as constants), a ``TorchFunctionMode``, a trace, a ``torch.compile``, or an
+    enabled ``torch.autocast`` (a trace would record its casts for one dtype)."""
     return (torch.utils._python_dispatch._get_current_dispatch_mode() is not None
             or torch._C._is_torch_function_mode_enabled() or torch.jit.is_tracing()
-            or torch.compiler.is_compiling())
+            or torch.compiler.is_compiling()
+            or any(torch.is_autocast_enabled(d) for d in ("cpu", "cuda")))
 
 
 def _spec(t: torch.Tensor | None):
