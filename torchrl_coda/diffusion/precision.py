@@ -11,7 +11,9 @@ likelihood (``tests/test_model.py``), not bit for bit.
 
 It pays on hardware with fast bfloat16 matrix units (GPUs; CPUs with AMX). On CPUs without them
 PyTorch emulates bfloat16 convolutions, which is slower than float32 (on the AVX2 development
-machine, a width-16 convolution takes 13x longer): it is off by default.
+machine, unguided sampling of 200 trajectories takes 5.1x as long, guided 3.1x:
+``benchmarks/sampler.py --autocast bfloat16``, ``benchmarks/results/sampler_bf16_cpu.json``): it
+is off by default.
 """
 
 from __future__ import annotations
