@@ -2,6 +2,7 @@
 
     OMP_NUM_THREADS=1 torchrun --standalone --nproc_per_node 2 examples/distributed_diffusion.py --steps 200
     torchrun --standalone --nproc_per_node 8 examples/distributed_diffusion.py --device cuda --steps 10000 --num-windows 65536
+    torchrun --standalone --nproc_per_node 8 examples/distributed_diffusion.py --device cuda --autocast bfloat16 ...
     torchrun --nnodes 2 --nproc_per_node 8 --rdzv-backend c10d --rdzv-endpoint host0:29500 --rdzv-id coda \
         examples/distributed_diffusion.py --device cuda ...                       # on each of 2 hosts
 
@@ -57,6 +58,8 @@ def main(argv=None) -> dict:
     p.add_argument("--num-windows", type=int, default=1024, help="windows to generate (global; not --n: torchrun would take it as one of its own options)")
     p.add_argument("--guidance-scale", type=float, default=0.6)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--autocast", default=None, choices=["bfloat16"],
+                   help="the network's forwards under torch.autocast (DiffusionConfig.autocast; for GPUs)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="runs/distributed_diffusion")
     a = p.parse_args(argv)
@@ -68,7 +71,8 @@ def main(argv=None) -> dict:
     rank, world = dist.get_rank(), dist.get_world_size()
     try:
         data = offline_data(a.vault, a.uid, a.seed)  # every rank: the same data
-        model = TrajectoryDiffusion.from_data(data, DiffusionConfig(horizon=21, batch_size=a.batch_size),
+        config = DiffusionConfig(horizon=21, batch_size=a.batch_size, autocast=a.autocast)
+        model = TrajectoryDiffusion.from_data(data, config,
                                               seed=a.seed, device=device)
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
@@ -85,7 +89,8 @@ def main(argv=None) -> dict:
         t0 = time.perf_counter()
         windows = sample_distributed(model, a.num_windows, seed=a.seed + 1, guidance=guidance)
         gen_s = time.perf_counter() - t0
-        out = {"world_size": world, "device": str(device), "fit_steps": a.steps, "global_batch": a.batch_size,
+        out = {"world_size": world, "device": str(device), "autocast": a.autocast, "fit_steps": a.steps,
+               "global_batch": a.batch_size,
                "fit_seconds": fit_s, "losses": losses, "generated": list(windows.batch_size),
                "generation_seconds": gen_s, "windows_per_s": a.num_windows / gen_s}
         if rank == 0:

@@ -7,10 +7,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+from torchrl_coda import TrajectoryDiffusion
+
 REPO = Path(__file__).resolve().parents[1]
-
-
-import pytest  # noqa: E402
 
 
 @pytest.mark.parametrize("data", ["default", "random_rollouts"])
@@ -54,19 +55,24 @@ def test_mamujoco_steering_quick(tmp_path):
     assert (tmp_path / "diffusion.pt").exists()
 
 
-def test_distributed_diffusion_two_processes(tmp_path):
-    """examples/distributed_diffusion.py under torchrun (2 gloo processes), on random-rollout data."""
+@pytest.mark.parametrize("autocast", [None, "bfloat16"])
+def test_distributed_diffusion_two_processes(tmp_path, autocast):
+    """examples/distributed_diffusion.py under torchrun (2 gloo processes), on random-rollout data
+    (with ``--autocast bfloat16``: the DDP fit and the sharded generation under autocast)."""
     pytest.importorskip("gymnasium_robotics")
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     out = tmp_path / "dd"
     proc = subprocess.run(
         [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
          str(REPO / "examples" / "distributed_diffusion.py"), "--vault", str(tmp_path / "none.vlt"),
-         "--steps", "3", "--batch-size", "8", "--num-windows", "6", "--out", str(out)],
+         "--steps", "3", "--batch-size", "8", "--num-windows", "6", "--out", str(out),
+         *(["--autocast", autocast] if autocast else [])],
         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(out.with_suffix(".json").read_text())
     assert result["world_size"] == 2 and result["generated"] == [6, 21]  # every rank holds all 6
     assert len(result["losses"]) == 3 and all(math.isfinite(v) for v in result["losses"])
+    assert result["autocast"] == autocast
     assert out.with_suffix(".pt").exists()  # rank 0's checkpoint
+    assert TrajectoryDiffusion.load(out.with_suffix(".pt")).config.autocast == autocast
