@@ -32,10 +32,10 @@ from torchrl_coda.diffusion.config import DiffusionConfig
 from torchrl_coda.diffusion.ema import make_ema
 from torchrl_coda.diffusion.guidance import CFGDenoiser, PolicyGuidance
 from torchrl_coda.diffusion.loss import edm_loss
+from torchrl_coda.diffusion.precision import AutocastDenoiser, network_autocast
 from torchrl_coda.diffusion.precond import EDMPrecond
 from torchrl_coda.diffusion.sampler import heun_sampler
 from torchrl_coda.diffusion.schedule import karras_sigmas
-from torchrl_coda.diffusion.precision import AutocastDenoiser, network_autocast
 from torchrl_coda.diffusion.traced import sampling_denoiser
 from torchrl_coda.diffusion.unet1d import TemporalUNet1D
 from torchrl_coda.checkpoint import atomic_save, install_deferring_handlers, load_checkpoint

@@ -53,7 +53,7 @@ def _intercepted() -> bool:
     """Whether something sits between Python and the kernels: a ``TorchDispatchMode`` (e.g.
     ``FlopCounterMode``, which sees no op of a replayed trace, and under which a trace would record
     the mode's results as constants), a ``TorchFunctionMode``, a trace, a ``torch.compile``, or an
-    enabled ``torch.autocast`` (a trace would record its casts for one dtype)."""
+    enabled ``torch.autocast`` (traces are recorded, and tested, in float32 only)."""
     return (torch.utils._python_dispatch._get_current_dispatch_mode() is not None
             or torch._C._is_torch_function_mode_enabled() or torch.jit.is_tracing()
             or torch.compiler.is_compiling()
