@@ -56,7 +56,14 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
 from reference_unet import reference_denoiser_like  # noqa: E402
-from sampler import benchmark_model, import_k_diffusion_sampling, matmul_rate, timed  # noqa: E402
+from sampler import (  # noqa: E402
+    bare_forwards,
+    benchmark_model,
+    import_k_diffusion_sampling,
+    k_diffusion_heun,
+    matmul_rate,
+    timed,
+)
 
 from torchrl_coda.diffusion.schedule import karras_sigmas  # noqa: E402
 
@@ -190,23 +197,10 @@ def main() -> dict:
     calls = 2 * s.num_steps - 1
     x, sigma = torch.randn(n, c, h), torch.full((n,), 1.0)
 
-    def bare(module):
-        def run():
-            with torch.no_grad():
-                for _ in range(calls):
-                    module(x, sigma)
-        return run
-
-    def k_diffusion():
-        torch.manual_seed(0)
-        latents = torch.randn(n, c, h) * sigmas32[0]
-        kds.sample_heun(ref, latents, sigmas32, s_churn=s.S_churn, s_tmin=s.S_min, s_tmax=s.S_max,
-                        s_noise=s.S_noise, disable=True)
-
-    rows = {"bare": bare(net),
+    rows = {"bare": bare_forwards(net, x, sigma, calls),
             "unguided": lambda: model.sample_channels(n, generator=torch.Generator().manual_seed(0))}
     if kds is not None:
-        rows["k_diffusion"] = k_diffusion
+        rows["k_diffusion"] = k_diffusion_heun(kds, ref, (n, c, h), sigmas32, s, device)
     compile_s = None
     if args.compile:
         compiled = torch.compile(net, dynamic=False)
@@ -214,7 +208,7 @@ def main() -> dict:
         with torch.no_grad():
             compile_diff = float((compiled(x, sigma) - net(x, sigma)).abs().max())
         compile_s = time.perf_counter() - t
-        rows["bare_compiled"] = bare(compiled)
+        rows["bare_compiled"] = bare_forwards(compiled, x, sigma, calls)
     for fn in rows.values():
         fn()
     times = {k: [] for k in rows}

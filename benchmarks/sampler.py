@@ -186,6 +186,26 @@ def timed(fn, sync) -> dict:
     return {"wall": time.perf_counter() - t, "cpu": time.process_time() - c}
 
 
+def bare_forwards(module, x: torch.Tensor, sigma: torch.Tensor, calls: int):
+    """A timed row: ``calls`` forwards of ``module(x, sigma)`` without autograd, no sampler."""
+    def run():
+        with torch.no_grad():
+            for _ in range(calls):
+                module(x, sigma)
+    return run
+
+
+def k_diffusion_heun(kds, denoiser, shape: tuple, sigmas32: torch.Tensor, s, device: torch.device):
+    """A timed row: k-diffusion's ``sample_heun`` driving ``denoiser`` with the sampler config ``s``'s
+    churn (its churn noise comes from the global RNG, seeded here)."""
+    def run():
+        torch.manual_seed(0)
+        latents = torch.randn(*shape, device=device) * sigmas32[0]
+        kds.sample_heun(denoiser, latents, sigmas32, s_churn=s.S_churn, s_tmin=s.S_min, s_tmax=s.S_max,
+                        s_noise=s.S_noise, disable=True)
+    return run
+
+
 def benchmark_model(n: int, horizon: int, device: torch.device):
     """``(layout, config, model)``: the benchmark's 2HalfCheetah-shaped ``TrajectoryDiffusion``.
 
@@ -270,13 +290,6 @@ def main() -> dict:
     flops_guidance_step = counter.get_total_flops()
     guided_steps = s.num_steps - 1  # the schedule gives the last step no guidance
 
-    def bare(module):
-        def run():
-            with torch.no_grad():
-                for _ in range(calls):
-                    module(x, sigma)
-        return run
-
     def stream():  # the noise drawn on the model's device (a CPU stream would dominate a GPU run)
         return torch.Generator(device=device).manual_seed(0)
 
@@ -293,17 +306,12 @@ def main() -> dict:
     def guided():
         model.sample_channels(n, guidance=guidance, generator=stream())
 
-    def k_diffusion():
-        torch.manual_seed(0)  # sample_heun draws its churn noise from the global RNG
-        latents = torch.randn(n, c, h, device=device) * sigmas[0]
-        kds.sample_heun(ref, latents, sigmas32, s_churn=s.S_churn, s_tmin=s.S_min, s_tmax=s.S_max,
-                        s_noise=s.S_noise, disable=True)
-
-    rows = {"bare": bare(net), "bare_reference": bare(ref), "unguided": unguided,
+    rows = {"bare": bare_forwards(net, x, sigma, calls), "bare_reference": bare_forwards(ref, x, sigma, calls),
+            "unguided": unguided,
             "unguided_untraced": lambda: unguided(untraced), "guided": guided,
             "fit_steps": fit_steps(trainee), "fit_steps_reference": fit_steps(trainee_ref)}
-    if kds is not None:
-        rows["k_diffusion"] = k_diffusion
+    if kds is not None:  # the reference sampler + the reference network, end to end
+        rows["k_diffusion"] = k_diffusion_heun(kds, ref, (n, c, h), sigmas32, s, device)
     if mixed is not None:
         rows["unguided_bf16"] = lambda: unguided(mixed)
         rows["guided_bf16"] = lambda: mixed.sample_channels(n, guidance=guidance, generator=stream())
