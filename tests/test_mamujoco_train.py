@@ -14,6 +14,7 @@ pytest.importorskip("gymnasium_robotics")
 pytest.importorskip("tensorstore")
 
 from torchrl_coda.data.vault import transitions_to_leaves, write_vault  # noqa: E402
+from torchrl_coda import TrajectoryDiffusion  # noqa: E402
 from torchrl_coda.envs import make_mamujoco_env  # noqa: E402
 from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig, run_dir, train_mamujoco  # noqa: E402
 from torchrl_coda.train.summary import collect_runs, markdown_table, mean_se, summarise  # noqa: E402
@@ -85,6 +86,22 @@ def test_resumed_run_equals_uninterrupted(tiny_vault, tmp_path, method):
     for key, value in a["loss"].items():
         torch.testing.assert_close(b["loss"][key], value, rtol=0, atol=0, msg=key)
     assert [h["loss_actor"] for h in a["history"]] == [h["loss_actor"] for h in b["history"]]
+
+
+def test_sampling_precision_sets_the_loaded_models_autocast(tiny_vault, tmp_path):
+    """The shared model is fitted in float32; each run samples it at its own precision."""
+    from torchrl_coda.train.mamujoco import fit_or_load_diffusion
+
+    bf16 = tiny(tiny_vault, tmp_path, method="coda", sampling_precision="bfloat16")
+    model, info = fit_or_load_diffusion(bf16, progress=False)  # fits, saves, loads
+    assert info["fitted_now"] and model.config.autocast == "bfloat16"
+    assert TrajectoryDiffusion.load(bf16.model_path()).config.autocast is None  # fitted in float32
+    again, info = fit_or_load_diffusion(tiny(tiny_vault, tmp_path, method="coda"), progress=False)
+    assert not info["fitted_now"] and again.config.autocast is None
+    s = train_mamujoco(MaMuJoCoTrainConfig(**{**bf16.__dict__, "eval_episodes": 0}), progress=False)
+    assert s["finished"] and all(math.isfinite(r["pool_logp"]) for r in s["refreshes"])
+    with pytest.raises(ValueError, match="sampling_precision"):
+        tiny(tiny_vault, tmp_path, sampling_precision="float16")
 
 
 def test_bad_inputs_name_the_field(tiny_vault, tmp_path):

@@ -65,6 +65,7 @@ __all__ = [
 
 METHODS = ("none", "diffusion", "coda")
 LEARNERS = ("maddpg_bc", "bc")
+SAMPLING_PRECISIONS = ("float32", "bfloat16")  # DiffusionConfig.autocast None / "bfloat16"
 DEFAULT_VAULT = str(Path(__file__).resolve().parents[2].parent / "shared" / "datasets" / "mamujoco" / "2halfcheetah.vlt")
 CHECKPOINT_FORMAT = 1
 
@@ -107,6 +108,9 @@ class MaMuJoCoTrainConfig:
         refresh_every: updates between generation rounds.
         pool_size: windows generated per round (paper: 1000).
         guidance_scale: λ of policy guidance, a number or ``"auto"`` (the adaptive choice).
+        sampling_precision: ``"float32"`` or ``"bfloat16"``: the diffusion network's forwards when
+            this run generates (``DiffusionConfig.autocast``; for GPUs). The shared model is fitted
+            in float32 whichever run fits it.
     """
 
     vault: str = DEFAULT_VAULT
@@ -140,6 +144,7 @@ class MaMuJoCoTrainConfig:
     refresh_every: int = 2000
     pool_size: int = 1000
     guidance_scale: str = "0.6"
+    sampling_precision: str = "float32"
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -156,6 +161,8 @@ class MaMuJoCoTrainConfig:
             raise ValueError(f"eval_episodes must be >= 0, got {self.eval_episodes}")
         if not 0.0 <= self.ratio <= 1.0:
             raise ValueError(f"ratio must be in [0, 1], got {self.ratio}")
+        if self.sampling_precision not in SAMPLING_PRECISIONS:
+            raise ValueError(f"sampling_precision must be one of {SAMPLING_PRECISIONS}, got {self.sampling_precision!r}")
         if self.guidance_scale != "auto":
             try:
                 scale = float(self.guidance_scale)
@@ -246,7 +253,7 @@ def fit_or_load_diffusion(cfg: MaMuJoCoTrainConfig, data=None, progress: bool = 
     device = resolve_device(cfg.device)
     if path.exists() and done_marker.exists():
         info = json.loads(done_marker.read_text())
-        model = TrajectoryDiffusion.load(path, device=device)
+        model = _sampling_in(TrajectoryDiffusion.load(path, device=device), cfg)
         if data is not None:  # index the data (the normaliser stays as fitted): the adaptive λ's realism
             model.prepare_data(data)  # check learns its observation/state map from them
         return model, {**info, "fitted_now": False}
@@ -266,9 +273,16 @@ def fit_or_load_diffusion(cfg: MaMuJoCoTrainConfig, data=None, progress: bool = 
             "batch_size": cfg.diffusion_batch_size, "lr": cfg.diffusion_lr}
     done_marker.write_text(json.dumps(info, indent=1))
     # every run samples from the model as loaded from the file, the one that fitted it included
-    model = TrajectoryDiffusion.load(path, device=device)
+    model = _sampling_in(TrajectoryDiffusion.load(path, device=device), cfg)
     model.prepare_data(data)
     return model, {**info, "fitted_now": True}
+
+
+def _sampling_in(model: TrajectoryDiffusion, cfg: MaMuJoCoTrainConfig) -> TrajectoryDiffusion:
+    """The loaded model with this run's sampling precision (a run choice, not part of the weights)."""
+    autocast = None if cfg.sampling_precision == "float32" else cfg.sampling_precision
+    model.config = dataclasses.replace(model.config, autocast=autocast)
+    return model
 
 
 # ------------------------------------------------------------------ the run
