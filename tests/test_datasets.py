@@ -132,6 +132,43 @@ def test_cache_with_two_dim_episode_ids_still_loads(tmp_path):
     assert w["episode"].shape == (8, 4) and bool((w["episode"] == w["episode"][:, :1]).all())
 
 
+def test_a_copy_installed_during_a_conversion_is_kept_and_a_stale_one_replaced(tmp_path, monkeypatch):
+    """The race behind a concurrent build's "No such file" (deterministic here): while one process
+    converts, another installs a fresh copy; the first keeps that copy instead of deleting it under
+    the other's feet. The copy that was there when a conversion started is replaced."""
+    import shutil
+
+    import torchrl_coda.data.datasets as datasets
+    from tensordict import TensorDict
+
+    _toy_vault(tmp_path / "v.vlt")
+    cache = tmp_path / "cache"
+    first = VaultDataset(tmp_path / "v.vlt", "toy", batch_size=4, root=cache)
+    path = first.data_path
+    stale = path.stat().st_ino
+    again = VaultDataset(tmp_path / "v.vlt", "toy", batch_size=4, root=cache, rebuild=True)
+    assert path.stat().st_ino != stale and len(again) == sum(LENGTHS)  # rebuild replaced it
+
+    installed = []
+    real = datasets.load_vault
+
+    def converting_while_another_installs(*args, **kwargs):
+        td = real(*args, **kwargs)
+        other = path.with_name(".other")  # another process's complete copy, installed now
+        TensorDict.load_memmap(path).clone().memmap_(other)
+        shutil.copy(path / MARKER, other / MARKER)
+        shutil.rmtree(path)
+        other.rename(path)
+        installed.append(path.stat().st_ino)
+        return td
+
+    monkeypatch.setattr(datasets, "load_vault", converting_while_another_installs)
+    third = VaultDataset(tmp_path / "v.vlt", "toy", batch_size=4, root=cache, rebuild=True)
+    assert installed and path.stat().st_ino == installed[0]  # the other's copy stays installed
+    assert len(third) == sum(LENGTHS) and (path / MARKER).is_file()
+    assert not [p for p in cache.rglob(".*tmp-*")] and not [p for p in cache.rglob(".*old-*")]
+
+
 def _build_in_child(vault, cache, barrier, out):
     torch.set_num_threads(1)
     barrier.wait()  # both children convert at the same moment

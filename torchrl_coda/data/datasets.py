@@ -17,6 +17,7 @@ Registered with TorchRL as ``load_dataset("vault:<vault_dir>", uid="Replay", bat
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -34,6 +35,11 @@ from torchrl.data.replay_buffers.storages import TensorStorage
 from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter, Writer
 
 from torchrl_coda.data.vault import EPISODE, METADATA_FILE, VaultFields, load_vault
+
+try:
+    import fcntl
+except ImportError:  # (not POSIX: installs are not locked)
+    fcntl = None
 
 __all__ = ["VaultDataset", "VaultDatasetConfig", "default_vault_cache"]
 
@@ -174,8 +180,12 @@ class VaultDataset(BaseDatasetExperienceReplay):
 
     def _build_cache(self, env) -> TensorDict:
         # Built in a private folder and moved into place only when complete, so that runs started
-        # side by side on a fresh machine (e.g. the sweep's two jobs) never see or delete a half-written
-        # cache: the first to finish installs its copy, the others load it.
+        # side by side on a fresh machine (e.g. the sweep's two jobs) never see or delete a
+        # half-written cache. The install is one step under a file lock: a copy that another process
+        # installed while this one was converting is kept and loaded (this one's is dropped); only the
+        # copy that was there when this conversion started (a stale one, or ``rebuild=True``'s) is
+        # replaced, so no process deletes a copy that another has just installed and is loading.
+        before = _folder_identity(self.data_path)
         td = load_vault(self.uid_dir, None, fields=self.fields, env=env)
         self.data_path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.data_path.with_name(f".{self.data_path.name}.tmp-{os.getpid()}")
@@ -185,18 +195,18 @@ class VaultDataset(BaseDatasetExperienceReplay):
         marker = {"signature": self._source_signature(), "transitions": td.shape[0],
                   "episodes": int(td.get(EPISODE).max()) + 1 if td.shape[0] else 0}
         (tmp / MARKER).write_text(json.dumps(marker))
-        if self.data_path.exists():  # a stale cache (or one another process installed meanwhile)
-            old = self.data_path.with_name(f".{self.data_path.name}.old-{os.getpid()}")
-            try:
-                os.replace(self.data_path, old)
-            except FileNotFoundError:
-                old = None
-            if old is not None:
-                shutil.rmtree(old, ignore_errors=True)
-        try:
-            os.replace(tmp, self.data_path)
-        except OSError:  # another process installed a complete copy first: use it
-            shutil.rmtree(tmp, ignore_errors=True)
+        old = None
+        with _install_lock(self.data_path):
+            now = _folder_identity(self.data_path)
+            if now is not None and now != before:  # another process installed a fresh copy meanwhile
+                shutil.rmtree(tmp, ignore_errors=True)
+            else:
+                if now is not None:  # the copy this conversion replaces
+                    old = self.data_path.with_name(f".{self.data_path.name}.old-{os.getpid()}")
+                    os.replace(self.data_path, old)
+                os.replace(tmp, self.data_path)
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
         return _episode_ids_1d(TensorDict.load_memmap(self.data_path))
 
     # --- conveniences ------------------------------------------------------------------------------
@@ -207,6 +217,29 @@ class VaultDataset(BaseDatasetExperienceReplay):
 
     def __len__(self) -> int:
         return len(self._storage)
+
+
+def _folder_identity(path: Path) -> tuple | None:
+    """``(device, inode)`` of a folder, ``None`` when absent: each installed copy is a new folder."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    return (st.st_dev, st.st_ino)
+
+
+@contextlib.contextmanager
+def _install_lock(path: Path):
+    """An exclusive ``flock`` on ``.<name>.lock`` beside ``path`` (POSIX; elsewhere no lock)."""
+    if fcntl is None:
+        yield
+        return
+    with open(path.with_name(f".{path.name}.lock"), "a") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def _episode_ids_1d(td: TensorDict) -> TensorDict:
