@@ -148,6 +148,10 @@ def test_a_copy_installed_during_a_conversion_is_kept_and_a_stale_one_replaced(t
     stale = path.stat().st_ino
     again = VaultDataset(tmp_path / "v.vlt", "toy", batch_size=4, root=cache, rebuild=True)
     assert path.stat().st_ino != stale and len(again) == sum(LENGTHS)  # rebuild replaced it
+    # the replaced copy's files are gone, but the dataset that opened them still reads them
+    old = first._storage._storage
+    assert torch.equal(old["agent", "observation"], again._storage._storage["agent", "observation"])
+    assert first.sample()["agent", "observation"].shape[0] == 4
 
     installed = []
     real = datasets.load_vault

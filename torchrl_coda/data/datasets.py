@@ -119,7 +119,8 @@ class VaultDataset(BaseDatasetExperienceReplay):
         if rebuild or not self._is_downloaded():
             data = self._build_cache(env)
         else:
-            data = _episode_ids_1d(TensorDict.load_memmap(self.data_path))
+            with _install_lock(self.data_path):  # (no install swaps the copy while it is opened)
+                data = _load_cache(self.data_path)
         if sampler is None and slice_len is not None:
             # the "episode" ids [T] as a static ``trajectories`` tensor: the same windows as
             # traj_key="episode", without re-reading the column at every sample
@@ -181,10 +182,11 @@ class VaultDataset(BaseDatasetExperienceReplay):
     def _build_cache(self, env) -> TensorDict:
         # Built in a private folder and moved into place only when complete, so that runs started
         # side by side on a fresh machine (e.g. the sweep's two jobs) never see or delete a
-        # half-written cache. The install is one step under a file lock: a copy that another process
-        # installed while this one was converting is kept and loaded (this one's is dropped); only the
-        # copy that was there when this conversion started (a stale one, or ``rebuild=True``'s) is
-        # replaced, so no process deletes a copy that another has just installed and is loading.
+        # half-written cache. The install and the opening of the installed copy are one step under a
+        # file lock: a copy that another process installed while this one was converting is kept and
+        # loaded (this one's is dropped); only the copy that was there when this conversion started
+        # (a stale one, or ``rebuild=True``'s) is replaced. Once opened, a copy's memory maps stay
+        # valid even if a later rebuild replaces and deletes its files (POSIX).
         before = _folder_identity(self.data_path)
         td = load_vault(self.uid_dir, None, fields=self.fields, env=env)
         self.data_path.parent.mkdir(parents=True, exist_ok=True)
@@ -205,9 +207,10 @@ class VaultDataset(BaseDatasetExperienceReplay):
                     old = self.data_path.with_name(f".{self.data_path.name}.old-{os.getpid()}")
                     os.replace(self.data_path, old)
                 os.replace(tmp, self.data_path)
+            data = _load_cache(self.data_path)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
-        return _episode_ids_1d(TensorDict.load_memmap(self.data_path))
+        return data
 
     # --- conveniences ------------------------------------------------------------------------------
     @property
@@ -240,6 +243,11 @@ def _install_lock(path: Path):
             yield
         finally:
             fcntl.flock(handle, fcntl.LOCK_UN)
+
+
+def _load_cache(path: Path) -> TensorDict:
+    """The installed cache, memory-mapped (every file opened now)."""
+    return _episode_ids_1d(TensorDict.load_memmap(path))
 
 
 def _episode_ids_1d(td: TensorDict) -> TensorDict:
