@@ -60,9 +60,8 @@ from sampler import (  # noqa: E402
     bare_forwards,
     benchmark_model,
     import_k_diffusion_sampling,
+    interleaved_rounds,
     k_diffusion_heun,
-    matmul_rate,
-    timed,
 )
 
 from torchrl_coda.diffusion.schedule import karras_sigmas  # noqa: E402
@@ -209,14 +208,7 @@ def main() -> dict:
             compile_diff = float((compiled(x, sigma) - net(x, sigma)).abs().max())
         compile_s = time.perf_counter() - t
         rows["bare_compiled"] = bare_forwards(compiled, x, sigma, calls)
-    for fn in rows.values():
-        fn()
-    times = {k: [] for k in rows}
-    rates = []
-    for _ in range(args.repeats):
-        rates.append(matmul_rate(device))
-        for name, fn in rows.items():
-            times[name].append(timed(fn, lambda: None))
+    times, rates = interleaved_rounds(rows, args.repeats, device, lambda: None)
     seconds = {k: statistics.median(t["wall"] for t in v) for k, v in times.items()}
 
     profile = profile_forward(net, x, sigma)

@@ -186,6 +186,21 @@ def timed(fn, sync) -> dict:
     return {"wall": time.perf_counter() - t, "cpu": time.process_time() - c}
 
 
+def interleaved_rounds(rows: dict, repeats: int, device: torch.device, sync) -> tuple[dict, list]:
+    """Every row once as a warm-up, then ``repeats`` rounds of every row in order, each round
+    after a matmul rate measured at the same thread count: ``(times per row, rates)``."""
+    for fn in rows.values():  # warm-up (allocator, oneDNN primitive caches, cuDNN algorithm choice)
+        fn()
+        sync()
+    times = {k: [] for k in rows}
+    rates = []
+    for _ in range(repeats):
+        rates.append(matmul_rate(device))
+        for name, fn in rows.items():
+            times[name].append(timed(fn, sync))
+    return times, rates
+
+
 def bare_forwards(module, x: torch.Tensor, sigma: torch.Tensor, calls: int):
     """A timed row: ``calls`` forwards of ``module(x, sigma)`` without autograd, no sampler."""
     def run():
@@ -331,15 +346,7 @@ def main() -> dict:
             fitter.prepare_data(layout.from_channels(model.sample_channels(2 * n, generator=torch.Generator().manual_seed(2))))
         rows["fit_shards_loop"] = lambda: fitter.fit(steps=FIT_STEPS, distributed=in_a_loop, progress=False)
         rows["fit_shards_threads"] = lambda: fitter.fit(steps=FIT_STEPS, distributed=on_threads, progress=False)
-    for fn in rows.values():  # warm-up (allocator, oneDNN primitive caches, cuDNN algorithm choice)
-        fn()
-        sync()
-    times = {k: [] for k in rows}
-    rates = []
-    for _ in range(args.repeats):
-        rates.append(matmul_rate(device))
-        for name, fn in rows.items():
-            times[name].append(timed(fn, sync))
+    times, rates = interleaved_rounds(rows, args.repeats, device, sync)
     load_after = os.getloadavg()
 
     # floors from the maths' FLOPs, the reference network's count (the fast network does the same
