@@ -34,7 +34,8 @@ def tiny_vault(tmp_path_factory):
 def tiny(tiny_vault, tmp_path, **kw):
     base = dict(vault=tiny_vault, dataset="Tiny", updates=6, batch_size=4, seq_len=5, eval_every=6,
                 eval_episodes=1, env_max_steps=20, log_every=2, checkpoint_every=3, out_dir=str(tmp_path / "runs"),
-                diffusion_fit_steps=5, sampler_steps=3, pool_size=8, refresh_every=3, guidance_scale="auto")
+                diffusion_fit_steps=5, sampler_steps=3, pool_size=8, refresh_every=3, guidance_scale="auto",
+                diffusion_width=8, diffusion_held_out_episodes=1, diffusion_realism_every=2, diffusion_realism_windows=4)
     base.update(kw)
     return MaMuJoCoTrainConfig(**base)
 
@@ -229,3 +230,32 @@ def test_discounted_return_to_go_reference_values():
     terminated = torch.tensor([False, False, False, True, False])  # a terminal at the start of episode 1
     g = discounted_return_to_go(reward, episode, terminated, gamma=0.5)
     assert g.tolist() == [1.75, 1.5, 1.0, 2.0, 2.0]
+
+
+def test_fit_watches_its_realism_and_a_model_of_another_spec_is_refused(tiny_vault, tmp_path):
+    from torchrl_coda.train.mamujoco import fit_or_load_diffusion
+
+    cfg = tiny(tiny_vault, tmp_path, method="diffusion")
+    model, info = fit_or_load_diffusion(cfg, progress=False)
+    assert info["fitted_now"] and model.layout.derives_observations and model.config.normalizer == "standard"
+    # validation loss and the realism report every diffusion_realism_every = 2 fit steps
+    assert [e["step"] for e in info["fit_history"]] == [2, 4]
+    assert all(math.isfinite(e["val_loss"]) and e["state_error"] > 0 for e in info["fit_history"])
+    folder = cfg.model_path().parent
+    assert (folder / "Tiny_fit.png").exists() and (folder / "Tiny_fit" / "csv").exists()
+    # the final report: real held-out windows are the floor, the synthetic ones are judged against it
+    assert info["realism"]["real"]["state_error"] < 1e-4 and info["realism"]["synthetic"]["state_error"] > 1e-3
+    assert info["spec"]["diffusion"]["unet"]["dim"] == 8 and info["spec"]["observations"] == "derived"
+    # a run summary carries the record
+    s = train_mamujoco(MaMuJoCoTrainConfig(**{**cfg.__dict__, "eval_episodes": 0}), progress=False)
+    assert s["diffusion"]["spec"] == info["spec"] and s["diffusion"]["realism"] == info["realism"]
+    # sampling-only settings share the model; a fit setting that differs is refused, naming it
+    again, info2 = fit_or_load_diffusion(tiny(tiny_vault, tmp_path, method="diffusion", sampler_steps=4), progress=False)
+    assert not info2["fitted_now"]
+    with pytest.raises(ValueError, match=r"diffusion\.unet\.dim \(saved 8, asked 16\)"):
+        fit_or_load_diffusion(tiny(tiny_vault, tmp_path, method="diffusion", diffusion_width=16), progress=False)
+    with pytest.raises(ValueError, match=r"observations \(saved 'derived', asked 'channels'\)"):
+        fit_or_load_diffusion(tiny(tiny_vault, tmp_path, method="diffusion", diffusion_observations="channels"),
+                              progress=False)
+    with pytest.raises(ValueError, match="diffusion_observations"):
+        tiny(tiny_vault, tmp_path, diffusion_observations="both")

@@ -41,9 +41,11 @@ try:
 except ImportError:  # (not POSIX: installs are not locked)
     fcntl = None
 
-__all__ = ["VaultDataset", "VaultDatasetConfig", "default_vault_cache"]
+__all__ = ["DEFAULT_VAULT", "VaultDataset", "VaultDatasetConfig", "default_vault_cache", "open_vault"]
 
 MARKER = ".complete.json"
+#: the shared 2HalfCheetah vaults beside a checkout (``../shared/datasets/mamujoco/2halfcheetah.vlt``)
+DEFAULT_VAULT = str(Path(__file__).resolve().parents[2].parent / "shared" / "datasets" / "mamujoco" / "2halfcheetah.vlt")
 
 
 def default_vault_cache() -> Path:
@@ -220,6 +222,16 @@ class VaultDataset(BaseDatasetExperienceReplay):
 
     def __len__(self) -> int:
         return len(self._storage)
+
+
+def open_vault(vault: str | os.PathLike, uid: str, batch_size: int = 1, slice_len: int | None = None) -> "VaultDataset":
+    """``VaultDataset(vault, uid, ...)`` with a clear error when the vault folder is not there."""
+    if not Path(vault).exists():
+        raise FileNotFoundError(
+            f"vault {os.fspath(vault)!r} not found: pass --vault <dir>.vlt (OG-MARL / flashbax Vault v1.2), e.g. "
+            "../shared/datasets/mamujoco/2halfcheetah.vlt"
+        )
+    return VaultDataset(vault, uid, batch_size=batch_size, slice_len=slice_len)
 
 
 def _folder_identity(path: Path) -> tuple | None:

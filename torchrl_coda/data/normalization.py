@@ -151,3 +151,82 @@ class CDFNormalizer(nn.Module):
         """Denormalise: ``x = F^{-1}(sigmoid(z))`` (float64 inside, so the data's bounds are hit
         exactly; returned in ``z``'s dtype). ``channels`` selects a slice of the channels."""
         return self.inverse_cdf(torch.sigmoid(z.double()), channels).to(z.dtype)
+
+
+class StandardNormalizer(nn.Module):
+    """Per-channel affine normaliser ``z = (x - mean_c) / std_c``, the ablation against the CDF one.
+
+    The CDF normaliser makes every channel's marginal Gaussian, but bends the near-linear links
+    between channels (a position moves by its velocity times ``dt``) into non-linear ones; an
+    affine map keeps them linear. Same interface as :class:`CDFNormalizer` (``fit``, ``forward``,
+    ``inverse(z, channels)``, ``fitted``). Its inverse does not clip to the data's range: callers
+    that need bounds (the sampler's action channels) clamp.
+
+    Args:
+        num_channels: C.
+        channel_dim: which axis holds the channels (``-2`` for ``[B, C, H]`` trajectories).
+        min_std: floor on a channel's std (a constant channel, e.g. ``terminated`` in HalfCheetah).
+    """
+
+    def __init__(self, num_channels: int, channel_dim: int = -2, min_std: float = 1e-3):
+        super().__init__()
+        self.channel_dim, self.min_std = channel_dim, min_std
+        self.register_buffer("mean", torch.zeros(num_channels, dtype=torch.float64))
+        self.register_buffer("std", torch.ones(num_channels, dtype=torch.float64))
+        self.register_buffer("fitted", torch.tensor(False))
+
+    @property
+    def num_channels(self) -> int:
+        return self.mean.shape[0]
+
+    @torch.no_grad()
+    def fit(self, data: torch.Tensor) -> "StandardNormalizer":
+        """Fit on flat data ``[T, C]`` (same errors as :meth:`CDFNormalizer.fit`)."""
+        if data.ndim != 2 or data.shape[1] != self.num_channels:
+            raise ValueError(
+                f"StandardNormalizer.fit expects [T, {self.num_channels}] data, got {list(data.shape)}"
+            )
+        if data.shape[0] == 0:
+            raise ValueError("StandardNormalizer.fit got an empty dataset (T = 0)")
+        if not torch.isfinite(data).all():
+            bad = (~torch.isfinite(data)).any(0).nonzero().flatten().tolist()
+            raise ValueError(f"StandardNormalizer.fit: non-finite values in channels {bad}")
+        d = data.to(torch.float64)
+        self.mean.copy_(d.mean(0))
+        self.std.copy_(d.std(0, correction=0).clamp_min(self.min_std))
+        self.fitted.fill_(True)
+        return self
+
+    def _affine(self, x: torch.Tensor, channels: slice | None):
+        if not bool(self.fitted):
+            raise RuntimeError("StandardNormalizer is not fitted: call fit(data) first")
+        mean, std = self.mean, self.std
+        if channels is not None:
+            mean, std = mean[channels], std[channels]
+        cd = self.channel_dim % x.ndim
+        if x.shape[cd] != mean.shape[0]:
+            raise ValueError(f"expected {mean.shape[0]} channels on dim {self.channel_dim}, got shape {list(x.shape)}")
+        shape = [1] * x.ndim
+        shape[cd] = -1
+        return mean.to(x.dtype).reshape(shape), std.to(x.dtype).reshape(shape)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        mean, std = self._affine(x, None)
+        return (x - mean) / std
+
+    def inverse(self, z: torch.Tensor, channels: slice | None = None) -> torch.Tensor:
+        """``x = mean + std * z``; ``channels`` selects a slice of the channels."""
+        mean, std = self._affine(z, channels)
+        return mean + std * z
+
+
+NORMALIZERS = {"cdf": CDFNormalizer, "standard": StandardNormalizer}
+
+
+def make_normalizer(kind: str, num_channels: int, num_knots: int = 1024) -> nn.Module:
+    """The normaliser named ``kind`` (``"cdf"``: the paper's; ``"standard"``: affine z-score)."""
+    if kind == "cdf":
+        return CDFNormalizer(num_channels, num_knots)
+    if kind == "standard":
+        return StandardNormalizer(num_channels)
+    raise ValueError(f"unknown normalizer {kind!r}; choose one of {sorted(NORMALIZERS)}")

@@ -8,6 +8,13 @@ One :class:`TrajectoryLayout` owns the mapping. Per time step the channels are, 
 so 2HalfCheetah has C = 17 + 2*12 + 2*3 + 1 + 1 = 49. The layout records which channels are
 actions (guidance needs them) and which are bounded. Windows of H consecutive steps are cut
 from episodes and never cross an episode end.
+
+Where every observation entry is a copy of a state entry (MaMuJoCo's observation map, e.g.
+2HalfCheetah's ``obs_0 = state[[4, 13, 3, ...]]``), the layout can hold that map as
+``observation_index`` ``[N][O]`` (state channel per observation entry, ``-1`` for a zero pad):
+the observation channels are then not generated at all (2HalfCheetah: C = 17 + 6 + 1 + 1 = 25)
+and :meth:`TrajectoryLayout.from_channels` derives each agent's observation from the generated
+state, so observations and state agree by construction.
 """
 
 from __future__ import annotations
@@ -36,6 +43,9 @@ class TrajectoryLayout:
         action_high: upper action bound.
         group: agent group name.
         state_key: global state key (ignored when ``state_dim == 0``).
+        observation_index: ``None`` (observations are channels of their own) or the env's
+            observation map ``[N][O]``: agent i's entry j is ``state[observation_index[i][j]]``
+            (``-1``: a zero pad). Then observations are derived from the state, not generated.
     """
 
     n_agents: int
@@ -46,6 +56,7 @@ class TrajectoryLayout:
     action_high: float = 1.0
     group: str = "agent"
     state_key: str = "state"
+    observation_index: list | None = None
     _slices: dict = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
@@ -59,8 +70,16 @@ class TrajectoryLayout:
                 f"action bounds must satisfy low < high, got [{self.action_low}, {self.action_high}]"
             )
         n, o, a, s = self.n_agents, self.obs_dim, self.action_dim, self.state_dim
-        bounds = [0, s, s + n * o, s + n * o + n * a, s + n * o + n * a + 1, s + n * o + n * a + 2]
+        if self.observation_index is not None:
+            self.observation_index = _check_observation_index(self.observation_index, n, o, s)
+        no = 0 if self.derives_observations else n * o
+        bounds = [0, s, s + no, s + no + n * a, s + no + n * a + 1, s + no + n * a + 2]
         self._slices = {k: slice(bounds[i], bounds[i + 1]) for i, k in enumerate(KINDS)}
+
+    @property
+    def derives_observations(self) -> bool:
+        """Whether observations are derived from the state (no observation channels)."""
+        return self.observation_index is not None
 
     # ----------------------------------------------------------------- construction
     @property
@@ -69,7 +88,8 @@ class TrajectoryLayout:
 
     @classmethod
     def from_tensordict(
-        cls, td: TensorDictBase, keys: TransitionKeys | None = None, **bounds: float
+        cls, td: TensorDictBase, keys: TransitionKeys | None = None,
+        observation_index: list | None = None, **bounds: float
     ) -> "TrajectoryLayout":
         """Infer the layout from transitions with batch ``[T]`` or ``[B, H]``.
 
@@ -77,6 +97,8 @@ class TrajectoryLayout:
             td: transitions in the DESIGN §3 layout.
             keys: field names (default group ``"agent"``, state ``"state"``; a missing state
                 key means a stateless layout).
+            observation_index: the env's observation map (see the class docstring); it is
+                checked against ``td`` (every observation must equal its state entries).
             **bounds: ``action_low`` / ``action_high`` overrides (default ``[-1, 1]``).
         """
         keys = keys or TransitionKeys()
@@ -112,6 +134,7 @@ class TrajectoryLayout:
             state_dim=state_dim,
             group=keys.group,
             state_key=keys.state or "state",
+            observation_index=observation_index,
             **bounds,
         )
 
@@ -137,6 +160,8 @@ class TrajectoryLayout:
     def to_dict(self) -> dict:
         d = asdict(self)
         d.pop("_slices", None)
+        if d["observation_index"] is None:  # layouts without a map read as before (old checkpoints)
+            d.pop("observation_index")
         return d
 
     # ----------------------------------------------------------------- channel indices
@@ -167,7 +192,8 @@ class TrajectoryLayout:
         parts = []
         if self.state_dim:
             parts.append(td.get(k.state))
-        parts.append(td.get(k.observation).flatten(nb))
+        if not self.derives_observations:
+            parts.append(td.get(k.observation).flatten(nb))
         parts.append(td.get(k.action).flatten(nb))
         parts.append(td.get(k.reward).mean(nb).reshape(*td.batch_size, 1))
         parts.append(_terminated(td).reshape(*td.batch_size, 1))
@@ -192,8 +218,8 @@ class TrajectoryLayout:
             )
         b, _, h = x.shape
         n, k = self.n_agents, self.keys
+        obs = self.observation_channels(x).transpose(1, 2).reshape(b, h, n, self.obs_dim)
         x = x.transpose(1, 2)  # [B, H, C]
-        obs = x[..., self.slice("observation")].reshape(b, h, n, self.obs_dim)
         act = x[..., self.slice("action")].reshape(b, h, n, self.action_dim)
         rew = x[..., self.slice("reward")].reshape(b, h, 1, 1).expand(b, h, n, 1)
         term = x[..., self.slice("terminated")].reshape(b, h, 1)
@@ -227,6 +253,37 @@ class TrajectoryLayout:
         td.refine_names(None, "time")
         return td
 
+    def observation_channels(self, x: torch.Tensor) -> torch.Tensor:
+        """Every agent's observation ``[B, N * O, H]`` from channels ``[B, C, H]`` (original units):
+        the observation channels, or the state's entries under the observation map."""
+        if not self.derives_observations:
+            return x[:, self.slice("observation")]
+        return self.derive_observations(x[:, self.slice("state")])
+
+    def derive_observations(self, state: torch.Tensor) -> torch.Tensor:
+        """``[B, S, H]`` states -> ``[B, N * O, H]`` observations under ``observation_index``."""
+        idx = torch.tensor(self.observation_index, device=state.device).reshape(-1)
+        padded = torch.cat([state, state.new_zeros(state.shape[0], 1, *state.shape[2:])], dim=1)
+        return padded[:, torch.where(idx < 0, self.state_dim, idx)]
+
+    def check_observation_map(self, td: TensorDictBase, atol: float = 1e-5) -> None:
+        """Raise ``ValueError`` naming the field if ``td``'s observations are not the map of its state."""
+        k = self.keys
+        state = td.get(k.state).to(torch.float32).reshape(-1, self.state_dim, 1)
+        obs = td.get(k.observation).to(torch.float32).reshape(-1, self.n_agents * self.obs_dim)
+        err = (self.derive_observations(state)[..., 0] - obs).abs()
+        if err.numel() and float(err.max()) > atol:
+            row, entry = divmod(int(err.argmax()), self.n_agents * self.obs_dim)
+            agent, j = divmod(entry, self.obs_dim)
+            src = self.observation_index[agent][j]
+            raise ValueError(
+                f"field {k.observation!r} does not follow the observation map: agent {agent} entry "
+                f"{j} should equal {'0 (pad)' if src < 0 else f'{k.state!r}[{src}]'} but differs by "
+                f"{float(err.max()):.3g} (flat row {row} of batch {list(td.batch_size)}); pass the "
+                "env's own map (observation_index) or "
+                "generate observations as channels (observation_index=None)"
+            )
+
     def check(self, td: TensorDictBase) -> None:
         """Raise a ``ValueError``/``KeyError`` naming the field if ``td`` does not fit the layout."""
         k = self.keys
@@ -253,10 +310,31 @@ class TrajectoryLayout:
                     "the model from these data (TrajectoryDiffusion.from_data) or pass data in "
                     "the model's layout"
                 )
+        if self.derives_observations:
+            self.check_observation_map(td)
         if _terminated_key(td) is None:
             raise KeyError(
                 "transitions need ('next', 'terminated') or ('next', 'done'); add the episode-end flags"
             )
+
+
+def _check_observation_index(index, n_agents: int, obs_dim: int, state_dim: int) -> list:
+    """The observation map as ``[N][O]`` nested int lists, or a ``ValueError`` naming what is wrong."""
+    if state_dim == 0:
+        raise ValueError("TrajectoryLayout.observation_index needs a state to derive observations from (state_dim = 0)")
+    rows = [[int(v) for v in row] for row in (index.tolist() if hasattr(index, "tolist") else index)]
+    if len(rows) != n_agents or any(len(r) != obs_dim for r in rows):
+        raise ValueError(
+            f"TrajectoryLayout.observation_index must be [n_agents={n_agents}][obs_dim={obs_dim}], "
+            f"got {len(rows)} rows of lengths {sorted({len(r) for r in rows})}"
+        )
+    bad = sorted({v for r in rows for v in r if not -1 <= v < state_dim})
+    if bad:
+        raise ValueError(
+            f"TrajectoryLayout.observation_index entries must be state channels in [0, {state_dim}) "
+            f"or -1 (pad), got {bad}"
+        )
+    return rows
 
 
 def _terminated_key(td: TensorDictBase):

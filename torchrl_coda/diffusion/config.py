@@ -28,6 +28,8 @@ class DiffusionConfig:
         grad_clip: max gradient norm (``None``: no clipping).
         ema_decay: decay of the weight EMA used for sampling.
         num_knots: CDF knots per channel.
+        normalizer: ``"cdf"`` (the paper's CDF + logit normaliser) or ``"standard"`` (per-channel
+            z-score, which keeps linear links between channels linear).
         sample_batch_size: trajectories per sampler call (bounds memory).
         trace_sampling: replay the sampler's denoiser calls from a TorchScript trace for batches of
             ``trace_min_batch`` trajectories or more (bit-equal outputs, less Python per call;
@@ -52,6 +54,7 @@ class DiffusionConfig:
     grad_clip: float | None = 1.0
     ema_decay: float = 0.999
     num_knots: int = 1024
+    normalizer: str = "cdf"
     sample_batch_size: int = 4096
     trace_sampling: bool = True
     trace_min_batch: int = 256
@@ -65,6 +68,8 @@ class DiffusionConfig:
         if self.sigma_data is not None and not self.sigma_data > 0:
             raise ValueError(f"DiffusionConfig.sigma_data must be > 0 or None, got {self.sigma_data}")
         check_autocast(self.autocast)
+        if self.normalizer not in ("cdf", "standard"):
+            raise ValueError(f"DiffusionConfig.normalizer must be 'cdf' or 'standard', got {self.normalizer!r}")
         for name in ("lr", "batch_size", "sample_batch_size", "trace_min_batch"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"DiffusionConfig.{name} must be > 0, got {getattr(self, name)}")

@@ -48,7 +48,7 @@ from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import set_recurrent_mode
 
 from torchrl_coda.data.normalization import CDFNormalizer
-from torchrl_coda.data.trajectories import TrajectoryLayout
+from torchrl_coda.data.trajectories import MASK, TrajectoryLayout
 
 
 class GuidanceWarning(RuntimeWarning):
@@ -265,7 +265,7 @@ class PolicyGuidance:
     def policy_inputs(self, x: torch.Tensor, layout: TrajectoryLayout) -> TensorDict:
         """Transitions ``[B, H]`` (observations, state, actions) from channels ``[B, C, H]``."""
         state = x[:, layout.slice("state")] if layout.state_dim else None
-        return self._inputs(x[:, layout.slice("observation")], x[:, layout.action_channels], state, layout)
+        return self._inputs(layout.observation_channels(x), x[:, layout.action_channels], state, layout)
 
     def _inputs(self, obs, act, state, layout: TrajectoryLayout) -> TensorDict:
         b, _, h = obs.shape
@@ -315,8 +315,13 @@ class PolicyGuidance:
         """
         acts, obs_sl, st_sl = layout.action_channels, layout.slice("observation"), layout.slice("state")
         z = denoised.detach()
-        obs = normalizer.inverse(z[:, obs_sl], obs_sl)
-        state = normalizer.inverse(z[:, st_sl], st_sl) if self._reads_state(layout) else None
+        if layout.derives_observations:  # observations are the state's entries under the env's map
+            state = normalizer.inverse(z[:, st_sl], st_sl)
+            obs = layout.derive_observations(state)
+            state = state if self._reads_state(layout) else None
+        else:
+            obs = normalizer.inverse(z[:, obs_sl], obs_sl)
+            state = normalizer.inverse(z[:, st_sl], st_sl) if self._reads_state(layout) else None
         act_bar = normalizer.inverse(z[:, acts], acts)
         with torch.enable_grad():
             act_bar = act_bar.detach().requires_grad_(True)
@@ -345,6 +350,29 @@ class PolicyGuidance:
             return out
 
         return hook
+
+
+@torch.no_grad()
+def pool_log_likelihood(guidance: PolicyGuidance, windows: TensorDictBase, layout: TrajectoryLayout,
+                        steps: int | None = None) -> float:
+    """Mean over windows of ``sum_t sum_i log pi_i(a_t^i | o_t^i) / (H N A)``: nats per action entry.
+
+    The one on-policy statistic of a pool: the guidance's own log-density (Gaussian surrogate
+    ``N(a; mu_i(o_i), 1)`` for deterministic actors, the real ``log_prob`` of stochastic ones) on
+    the policy inputs the guidance itself reads (:meth:`PolicyGuidance.policy_inputs`, so
+    derived observations too). Used by the refresh schedule's staleness scoring, the training
+    loop's pool diagnostics and the realism report.
+
+    Args:
+        guidance: whose policy scores the windows.
+        windows: ``[n, H]`` transitions (synthetic or real) in the model's layout.
+        layout: the model's channel layout.
+        steps: score only the first ``steps`` steps of each window (``None``: all ``H``).
+    """
+    w = windows if steps is None else windows[:, :steps]
+    x = layout.to_channels(w.exclude(MASK))
+    ll = guidance.trajectory_log_prob(guidance.policy_inputs(x, layout), layout)
+    return float(ll.mean()) / (w.shape[1] * layout.n_agents * layout.action_dim)
 
 
 def unit_per_trajectory(g: torch.Tensor) -> torch.Tensor:

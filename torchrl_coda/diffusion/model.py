@@ -21,7 +21,7 @@ from tensordict import TensorDict, TensorDictBase
 from tqdm.auto import tqdm
 
 from torchrl_coda.data.keys import TransitionKeys
-from torchrl_coda.data.normalization import CDFNormalizer
+from torchrl_coda.data.normalization import make_normalizer
 from torchrl_coda.data.trajectories import (
     TrajectoryLayout,
     episode_ends,
@@ -47,7 +47,7 @@ Condition = Callable[[TensorDictBase, torch.Generator | None], torch.Tensor]
 CHECKPOINT_FORMAT = 2  # 2 adds the training generator's state and the fit target (1 still loads)
 DEFAULT_FIT_STEPS = 10_000
 # config entries that fix the weights' shapes: a checkpoint must agree on them to be loaded
-ARCHITECTURE_KEYS = ("horizon", "unet", "cond_dim", "num_knots")
+ARCHITECTURE_KEYS = ("horizon", "unet", "cond_dim", "num_knots", "normalizer")
 
 
 def _flat_transitions(data) -> TensorDictBase:
@@ -107,7 +107,7 @@ class TrajectoryDiffusion(torch.nn.Module):
         self.config = config or DiffusionConfig()
         c = layout.num_channels
         sd = sigma_data or self.config.sigma_data or math.pi / math.sqrt(3.0)
-        self.normalizer = CDFNormalizer(c, self.config.num_knots)
+        self.normalizer = make_normalizer(self.config.normalizer, c, self.config.num_knots)
         with torch.random.fork_rng(devices=[], enabled=seed is not None):
             if seed is not None:  # weight initialisation from its own seed, global RNG untouched
                 torch.manual_seed(seed)
@@ -125,7 +125,8 @@ class TrajectoryDiffusion(torch.nn.Module):
     @classmethod
     def from_data(cls, data, config: DiffusionConfig | None = None,
                   keys: TransitionKeys | None = None, *, device: str | torch.device | None = None,
-                  seed: int | None = None, **bounds) -> "TrajectoryDiffusion":
+                  seed: int | None = None, observation_index: list | None = None,
+                  **bounds) -> "TrajectoryDiffusion":
         """A model whose layout and normaliser come from offline transitions (flat ``[T]``).
 
         Args:
@@ -134,13 +135,17 @@ class TrajectoryDiffusion(torch.nn.Module):
             keys: field names (default group ``"agent"``, state ``"state"``).
             device: where the model lives (see the class docstring).
             seed: seed of the weight initialisation (``None``: torch's global RNG).
+            observation_index: the env's observation map ``[N][O]`` (state entry per
+                observation entry, e.g. :func:`torchrl_coda.envs.mamujoco_observation_index`):
+                observations are then derived from the generated state instead of generated
+                (:class:`~torchrl_coda.data.trajectories.TrajectoryLayout`); it must hold for ``data``.
             **bounds: ``action_low`` / ``action_high`` (default ``[-1, 1]``).
         """
         td = _flat_transitions(data)
         if td.batch_size.numel() == 0:
             raise ValueError("the dataset is empty (no transitions); pass a non-empty dataset")
         flat = td.reshape(-1) if td.batch_dims == 2 else td
-        layout = TrajectoryLayout.from_tensordict(flat, keys, **bounds)
+        layout = TrajectoryLayout.from_tensordict(flat, keys, observation_index, **bounds)
         model = cls(layout, config, device=device, seed=seed)
         model.prepare_data(td)
         return model
@@ -157,7 +162,7 @@ class TrajectoryDiffusion(torch.nn.Module):
 
     @property
     def device(self) -> torch.device:
-        return self.normalizer.knots.device
+        return self.normalizer.fitted.device
 
     # ------------------------------------------------------------------ data
     def prepare_data(self, data) -> None:
@@ -530,7 +535,7 @@ class TrajectoryDiffusion(torch.nn.Module):
             ValueError: the checkpoint's layout (agents, channels, bounds) or architecture
                 (``horizon``, ``unet``, ``cond_dim``, ``num_knots``) differs from this model's.
         """
-        if state.get("layout") != self.layout.to_dict():
+        if _layout_dict(state.get("layout")) != self.layout.to_dict():
             raise ValueError(
                 f"checkpoint layout {state.get('layout')} does not match this model's layout "
                 f"{self.layout.to_dict()}; load it with TrajectoryDiffusion.load(path) instead"
@@ -553,6 +558,14 @@ class TrajectoryDiffusion(torch.nn.Module):
             raise ValueError(f"checkpoint weights do not fit this model: {err}") from err
         self.step = int(state.get("step", 0))
         self._fit_target = state.get("fit_target")
+
+
+def _layout_dict(d):
+    """A checkpoint's layout as :meth:`TrajectoryLayout.to_dict` writes it now (``None`` if unreadable)."""
+    try:
+        return TrajectoryLayout(**d).to_dict()
+    except (TypeError, ValueError):
+        return d
 
 
 def _normal(v):

@@ -138,7 +138,10 @@ class AdaptiveScale:
             fraction of the best gain over lambda = 0 (``None``: probe the whole grid).
         realism: ``"auto"`` (an :class:`ObservationStateConsistency` learned from the model's
             training data, likelihood only when there is no such map), ``None`` (likelihood
-            only), or a callable ``channels [B, C, H] -> [B]`` mismatch (lower is more realistic).
+            only), or a callable ``channels [B, C, H] -> [B]`` mismatch (lower is more realistic),
+            e.g. the simulator's :class:`~torchrl_coda.realism.physics.PhysicsRealism`.
+        realism_max: an absolute bound on the probe's mean mismatch on top of the relative one
+            (``None``: none); e.g. 0.25 data std of one-step state error with physics realism.
     """
 
     grid: tuple[float, ...] = (0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)
@@ -146,6 +149,7 @@ class AdaptiveScale:
     realism_tolerance: float = 0.25
     collapse_fraction: float | None = 0.5
     realism: str | Realism | None = "auto"
+    realism_max: float | None = None
 
     def __post_init__(self):
         grid = tuple(float(v) for v in self.grid)
@@ -160,11 +164,14 @@ class AdaptiveScale:
             raise ValueError(f"AdaptiveScale.realism_tolerance must be >= 0, got {self.realism_tolerance}")
         if self.collapse_fraction is not None and not 0 < self.collapse_fraction <= 1:
             raise ValueError(f"AdaptiveScale.collapse_fraction must be in (0, 1] or None, got {self.collapse_fraction}")
+        if self.realism_max is not None and not self.realism_max > 0:
+            raise ValueError(f"AdaptiveScale.realism_max must be > 0 or None, got {self.realism_max}")
         if isinstance(self.realism, str) and self.realism != "auto":
             raise ValueError(f"AdaptiveScale.realism must be 'auto', None or a callable, got {self.realism!r}")
 
 
-def choose_scale(grid, log_likelihood, realism=None, tolerance: float = 0.25) -> tuple[int, list[bool]]:
+def choose_scale(grid, log_likelihood, realism=None, tolerance: float = 0.25,
+                 realism_max: float | None = None) -> tuple[int, list[bool]]:
     """The grid index of the largest-likelihood admissible lambda.
 
     Args:
@@ -172,6 +179,8 @@ def choose_scale(grid, log_likelihood, realism=None, tolerance: float = 0.25) ->
         log_likelihood: mean probe log-likelihood per lambda.
         realism: mean probe realism mismatch per lambda (``None``: likelihood only).
         tolerance: admissible iff ``realism[i] <= (1 + tolerance) realism[0] + 1e-3``.
+        realism_max: and ``realism[i] <= realism_max`` (``None``: no absolute bound; lambda = 0
+            stays admissible either way: it is the unguided fallback).
 
     Returns:
         ``(index, admissible)``; ties go to the smaller lambda, non-finite likelihoods never win.
@@ -181,6 +190,8 @@ def choose_scale(grid, log_likelihood, realism=None, tolerance: float = 0.25) ->
         admissible = [True] * n
     else:
         bound = (1 + tolerance) * realism[0] + 1e-3
+        if realism_max is not None:
+            bound = min(bound, realism_max)
         admissible = [i == 0 or (math.isfinite(r) and r <= bound) for i, r in enumerate(realism)]
     ll = [v if math.isfinite(v) else -math.inf for v in log_likelihood]
     best = 0

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING
 import torch
 from tensordict import TensorDictBase
 
-from torchrl_coda.data.trajectories import MASK
+from torchrl_coda.diffusion.guidance import pool_log_likelihood
 from torchrl_coda.diffusion.process_group import any_rank
 
 if TYPE_CHECKING:
@@ -118,12 +118,7 @@ class RefreshSchedule:
         guidance = self.source.guidance
         if guidance is None or windows is None:
             return None
-        layout = self.source.model.layout
-        probe = windows[: self.stale_probe]
-        x = layout.to_channels(probe.exclude(MASK))
-        ll = guidance.trajectory_log_prob(guidance.policy_inputs(x, layout), layout)
-        entries = probe.shape[1] * layout.n_agents * layout.action_dim
-        return float(ll.mean()) / entries
+        return pool_log_likelihood(guidance, windows[: self.stale_probe], self.source.model.layout)
 
     def due(self, step: int, windows: TensorDictBase | None) -> str | None:
         """The cause of a refresh due at ``step`` (``None``: keep the pool); may run a check."""

@@ -297,7 +297,7 @@ class SyntheticSource:
                 stopped = True
                 break
         index, admissible = choose_scale(grid, lls, mismatch if realism is not None else None,
-                                         a.realism_tolerance)
+                                         a.realism_tolerance, a.realism_max)
         chosen = broadcast_float(grid[index]) if self.sharded else grid[index]  # rank 0's choice
         return {
             "guidance_scale": chosen,

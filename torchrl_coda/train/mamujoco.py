@@ -38,19 +38,16 @@ from torchrl.objectives import SoftUpdate
 from tqdm.auto import tqdm
 
 from torchrl_coda.checkpoint import atomic_save, install_deferring_handlers, load_checkpoint
-from torchrl_coda.data.datasets import VaultDataset
+from torchrl_coda.data.datasets import DEFAULT_VAULT, VaultDataset, open_vault
 from torchrl_coda.data.keys import SYNTHETIC
 from torchrl_coda.data.vault import check_vault_specs
-from torchrl_coda.diffusion.config import DiffusionConfig
-from torchrl_coda.diffusion.guidance import PolicyGuidance
-from torchrl_coda.diffusion.model import TrajectoryDiffusion
-from torchrl_coda.diffusion.sampler import HeunSamplerConfig
-from torchrl_coda.diffusion.unet1d import UNet1DConfig
+from torchrl_coda.diffusion.guidance import PolicyGuidance, pool_log_likelihood
 from torchrl_coda.envs.mamujoco import SCENARIOS, make_mamujoco_env
 from torchrl_coda.modules.critics import TwinCritic, TwinCriticConfig
 from torchrl_coda.modules.gru_actor import GRUActor, GRUActorConfig
 from torchrl_coda.objectives.maddpg_bc import BCLoss, MADDPGBCConfig, MADDPGBCLoss
 from torchrl_coda.replay.transforms import CODATransform
+from torchrl_coda.train.mamujoco_diffusion import adaptive_scale, diffusion_config, fit_or_load_diffusion
 from torchrl_coda.utils import resolve_device
 
 __all__ = [
@@ -66,7 +63,7 @@ __all__ = [
 METHODS = ("none", "diffusion", "coda")
 LEARNERS = ("maddpg_bc", "bc")
 SAMPLING_PRECISIONS = ("float32", "bfloat16")  # DiffusionConfig.autocast None / "bfloat16"
-DEFAULT_VAULT = str(Path(__file__).resolve().parents[2].parent / "shared" / "datasets" / "mamujoco" / "2halfcheetah.vlt")
+DIFFUSION_OBSERVATIONS = ("derived", "channels")
 CHECKPOINT_FORMAT = 1
 
 
@@ -98,16 +95,27 @@ class MaMuJoCoTrainConfig:
         threads: torch intra-op threads of this run.
         out_dir: root of the run folders (``<out_dir>/<dataset>/<learner>-<method>/seed<k>``).
         diffusion_path: the fitted model (default ``<out_dir>/diffusion/<dataset>.pt``).
-        diffusion_fit_steps: fit steps when the model has to be fitted (3000 here; the paper trains
-            longer on a GPU).
+        diffusion_fit_steps: fit steps when the model has to be fitted (the paper's "10,000 training
+            epochs" on a GPU; here the realism ablation's choice, ``docs/realism.md``).
         diffusion_batch_size: windows per fit step (256 here; paper: 1000).
         diffusion_lr: Adam learning rate of the fit.
-        diffusion_width: U-Net width (paper: 16).
+        diffusion_width: U-Net width. The paper's "U-Net embedding 16" learns little joint structure
+            on 2HalfCheetah (one-step state error 1.44 data std); 64 is the realism ablation's choice.
+        diffusion_observations: ``"derived"``: generate state, actions and reward, and derive each
+            agent's observation from the state by MaMuJoCo's observation map (consistent by
+            construction); ``"channels"``: generate observations as channels of their own (the paper's).
+        diffusion_normalizer: ``"standard"`` (per-channel z-score, the ablation's choice) or ``"cdf"``
+            (the paper's CDF + logit normaliser).
+        diffusion_held_out_episodes: episodes of the vault left out of the fit (evenly spread): the
+            validation loss, the realism reference's held-out windows and its novelty floor.
+        diffusion_realism_every: fit steps between validation loss + realism report (``0``: off).
+        diffusion_realism_windows: unguided windows of each realism report during the fit.
         sampler_steps: Heun steps (paper: 40).
         ratio: synthetic fraction α of each batch (paper Algorithm 2's mix ratio).
         refresh_every: updates between generation rounds.
         pool_size: windows generated per round (paper: 1000).
-        guidance_scale: λ of policy guidance, a number or ``"auto"`` (the adaptive choice).
+        guidance_scale: λ of policy guidance, a number or ``"auto"`` (the adaptive choice, judged by
+            the simulator's one-step state error: :func:`~torchrl_coda.train.mamujoco_diffusion.adaptive_scale`).
         sampling_precision: ``"float32"`` or ``"bfloat16"``: the diffusion network's forwards when
             this run generates (``DiffusionConfig.autocast``; for GPUs). The shared model is fitted
             in float32 whichever run fits it.
@@ -135,10 +143,15 @@ class MaMuJoCoTrainConfig:
     threads: int = 1
     out_dir: str = "runs/mamujoco"
     diffusion_path: str = ""
-    diffusion_fit_steps: int = 3000
+    diffusion_fit_steps: int = 4000
     diffusion_batch_size: int = 256
     diffusion_lr: float = 1e-3
-    diffusion_width: int = 16
+    diffusion_width: int = 64
+    diffusion_observations: str = "derived"
+    diffusion_normalizer: str = "standard"
+    diffusion_held_out_episodes: int = 5
+    diffusion_realism_every: int = 500
+    diffusion_realism_windows: int = 200
     sampler_steps: int = 40
     ratio: float = 0.5
     refresh_every: int = 2000
@@ -157,6 +170,14 @@ class MaMuJoCoTrainConfig:
                      "refresh_every", "pool_size", "threads", "sampler_steps", "diffusion_width", "env_max_steps"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.diffusion_observations not in DIFFUSION_OBSERVATIONS:
+            raise ValueError(f"diffusion_observations must be one of {DIFFUSION_OBSERVATIONS}, "
+                             f"got {self.diffusion_observations!r}")
+        if self.diffusion_normalizer not in ("standard", "cdf"):
+            raise ValueError(f"diffusion_normalizer must be 'standard' or 'cdf', got {self.diffusion_normalizer!r}")
+        for name in ("diffusion_held_out_episodes", "diffusion_realism_every", "diffusion_realism_windows"):
+            if int(getattr(self, name)) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if self.eval_episodes < 0:
             raise ValueError(f"eval_episodes must be >= 0, got {self.eval_episodes}")
         if not 0.0 <= self.ratio <= 1.0:
@@ -189,12 +210,7 @@ def run_dir(cfg: MaMuJoCoTrainConfig) -> Path:
 
 def load_windows(cfg: MaMuJoCoTrainConfig) -> VaultDataset:
     """The vault as a buffer of ``[batch_size, seq_len]`` windows (never crossing an episode end)."""
-    if not Path(cfg.vault).exists():
-        raise FileNotFoundError(
-            f"vault {cfg.vault!r} not found: pass --vault <dir>.vlt (OG-MARL / flashbax Vault v1.2), e.g. "
-            "../shared/datasets/mamujoco/2halfcheetah.vlt"
-        )
-    return VaultDataset(cfg.vault, cfg.dataset, batch_size=cfg.batch_size, slice_len=cfg.seq_len)
+    return open_vault(cfg.vault, cfg.dataset, batch_size=cfg.batch_size, slice_len=cfg.seq_len)
 
 
 def check_data_against_env(batch: TensorDictBase, env) -> dict:
@@ -235,56 +251,6 @@ def evaluate_actor(actor: GRUActor, env, episodes: int) -> list[float]:
 # ------------------------------------------------------------------ diffusion model
 
 
-def diffusion_config(cfg: MaMuJoCoTrainConfig) -> DiffusionConfig:
-    """Horizon ``seq_len + 1`` (every synthetic step of a learner window has its successor), paper sizes."""
-    return DiffusionConfig(horizon=cfg.seq_len + 1, unet=UNet1DConfig(dim=cfg.diffusion_width),
-                           sampler=HeunSamplerConfig(num_steps=cfg.sampler_steps),
-                           batch_size=cfg.diffusion_batch_size, lr=cfg.diffusion_lr)
-
-
-def fit_or_load_diffusion(cfg: MaMuJoCoTrainConfig, data=None, progress: bool = True) -> tuple[TrajectoryDiffusion, dict]:
-    """Load ``cfg.model_path()`` if a finished fit is there, else fit (resuming a partial fit) and save.
-
-    Returns:
-        ``(model, info)`` with ``info = {"path", "fit_steps", "fit_seconds", "fitted_now"}``.
-    """
-    path = cfg.model_path()
-    done_marker = path.with_suffix(".json")
-    device = resolve_device(cfg.device)
-    if path.exists() and done_marker.exists():
-        info = json.loads(done_marker.read_text())
-        model = _sampling_in(TrajectoryDiffusion.load(path, device=device), cfg)
-        if data is not None:  # index the data (the normaliser stays as fitted): the adaptive λ's realism
-            model.prepare_data(data)  # check learns its observation/state map from them
-        return model, {**info, "fitted_now": False}
-    data = load_windows(cfg) if data is None else data
-    t0 = time.perf_counter()
-    gen = torch.Generator().manual_seed(12345)
-    with torch.random.fork_rng(devices=[]):  # the run that fits draws the same batches as the others
-        if path.exists():  # an interrupted fit: continue it
-            model = TrajectoryDiffusion.load(path, device=device)
-            model.fit(data, resume_from=path, checkpoint_path=path, progress=progress)
-        else:
-            # weight initialisation from a fixed seed: the same model whichever run fits it
-            model = TrajectoryDiffusion.from_data(data, diffusion_config(cfg), device=device, seed=12345)
-            model.fit(steps=cfg.diffusion_fit_steps, generator=gen, checkpoint_path=path, progress=progress)
-    info = {"path": str(path), "fit_steps": cfg.diffusion_fit_steps, "fit_seconds": time.perf_counter() - t0,
-            "dataset": cfg.dataset, "horizon": cfg.seq_len + 1, "width": cfg.diffusion_width,
-            "batch_size": cfg.diffusion_batch_size, "lr": cfg.diffusion_lr}
-    done_marker.write_text(json.dumps(info, indent=1))
-    # every run samples from the model as loaded from the file, the one that fitted it included
-    model = _sampling_in(TrajectoryDiffusion.load(path, device=device), cfg)
-    model.prepare_data(data)
-    return model, {**info, "fitted_now": True}
-
-
-def _sampling_in(model: TrajectoryDiffusion, cfg: MaMuJoCoTrainConfig) -> TrajectoryDiffusion:
-    """The loaded model with this run's sampling precision (a run choice, not part of the weights)."""
-    autocast = None if cfg.sampling_precision == "float32" else cfg.sampling_precision
-    model.config = dataclasses.replace(model.config, autocast=autocast)
-    return model
-
-
 # ------------------------------------------------------------------ the run
 
 
@@ -317,7 +283,7 @@ class _Run:
         if cfg.method != "none":
             model, self.diffusion_info = fit_or_load_diffusion(cfg, self.data, progress=False)
             guided = cfg.method == "coda"
-            scale = cfg.guidance_scale if cfg.guidance_scale == "auto" else float(cfg.guidance_scale)
+            scale = adaptive_scale(cfg, model) if cfg.guidance_scale == "auto" else float(cfg.guidance_scale)
             self.transform = CODATransform(
                 model, self.actor if guided else None, ratio=cfg.ratio,
                 refresh_every=cfg.refresh_every, num_trajectories=cfg.pool_size,
@@ -392,12 +358,10 @@ class _Run:
         self.step += 1
         return {"out": out, "batch": batch}
 
-    @torch.no_grad()
     def _pool_log_likelihood(self, windows) -> float:
-        """Mean over windows of ``Σ_t Σ_i log N(a; μ_i(o), 1)`` (the guidance's surrogate), steps 0..L-1."""
-        w = windows[:, : self.cfg.seq_len]
-        td = w.select("state", ("agent", "observation"), ("agent", "action")).to(self.device)
-        return float(self.guidance.trajectory_log_prob(td, self.model.layout).mean())
+        """``Σ_t Σ_i log N(a; μ_i(o), 1) / (L N A)`` over steps 0..L-1, nats per action entry
+        (:func:`~torchrl_coda.diffusion.guidance.pool_log_likelihood`, the refresh schedule's scoring)."""
+        return pool_log_likelihood(self.guidance, windows.to(self.device), self.model.layout, steps=self.cfg.seq_len)
 
     def _log_refresh(self, old_pool, seconds: float) -> None:
         entry = {"step": self.step, "seconds": seconds, "pool_logp": self._pool_log_likelihood(self.transform._windows)}

@@ -1,0 +1,146 @@
+"""How real are a model's MaMuJoCo windows? The realism report, judged by the simulator.
+
+    python examples/mamujoco_realism.py --model runs/mamujoco/diffusion/Replay.pt --out outputs/realism --check
+
+Samples ``--windows`` unguided windows from fixed seeds and runs the realism report on them and,
+as its floor, on real windows of the held-out episodes: one-step re-simulation in MuJoCo
+(state error in data std, reward error), each agent's observation against MaMuJoCo's map of the
+state, lag-1 autocorrelation and step sizes per state channel, per-channel Wasserstein distances
+and novelty against the training windows. ``--policies Good Medium`` adds pools guided by the
+vault's behaviour actors at each of ``--scales``. Writes ``realism.json`` and ``realism.png`` to
+``--out``; with ``--check`` it exits 1 when the unguided windows miss a threshold
+(:class:`~torchrl_coda.realism.RealismThresholds`).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+from tqdm.auto import tqdm
+
+from torchrl_coda import PolicyGuidance, TrajectoryDiffusion
+from torchrl_coda.cli import config_from_args
+from torchrl_coda.envs.mamujoco_physics import MuJoCoSimulator, mamujoco_observation_index
+from torchrl_coda.modules.behaviour_actors import load_behaviour_actors
+from torchrl_coda.realism import RealismReference, RealismThresholds, held_out_split, realism_report, vault_transitions
+from torchrl_coda.train.mamujoco import DEFAULT_VAULT
+
+
+@dataclass
+class RealismConfig:
+    """Settings of one report.
+
+    Args:
+        model: the fitted ``TrajectoryDiffusion`` checkpoint.
+        vault: the vault folder the model was fitted on.
+        dataset: the vault uid (``Replay``, ``Medium``, ...).
+        windows: unguided windows sampled for the report.
+        seed: seed of the sampler's noise.
+        held_out_episodes: episodes held out of the model's fit (the same split as the fit's).
+        policies: behaviour actors of the vault (``policies/<uid>_actor_<i>.pt``) that guide extra pools.
+        scales: guidance scales lambda of those pools.
+        guided_windows: windows per guided pool.
+        check: exit 1 when the unguided windows miss a threshold.
+        out: output folder (``realism.json``, ``realism.png``).
+        threads: torch intra-op threads.
+    """
+
+    model: str = ""
+    vault: str = DEFAULT_VAULT
+    dataset: str = "Replay"
+    windows: int = 1000
+    seed: int = 0
+    held_out_episodes: int = 5
+    policies: tuple[str, ...] = ()
+    scales: tuple[float, ...] = (0.0, 0.6, 1.0, 3.0, 10.0)
+    guided_windows: int = 500
+    check: bool = False
+    out: str = "outputs/realism"
+    threads: int = 1
+
+    def __post_init__(self):
+        if not self.model:
+            raise ValueError("--model is required: the checkpoint of a fitted TrajectoryDiffusion")
+        if not Path(self.model).exists():
+            raise ValueError(f"--model {self.model!r}: no such file")
+        for name in ("windows", "guided_windows", "threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+
+
+def main(argv=None) -> dict:
+    cfg = config_from_args(RealismConfig, argv, description=__doc__)
+    torch.set_num_threads(cfg.threads)
+    t0 = time.perf_counter()
+    model = TrajectoryDiffusion.load(cfg.model)
+    fit, held_out = held_out_split(vault_transitions(cfg.vault, cfg.dataset), cfg.held_out_episodes)
+    reference = RealismReference.from_transitions(fit, held_out, model.config.horizon,
+                                                  observation_index=mamujoco_observation_index())
+    simulator = MuJoCoSimulator("HalfCheetah", "2x3")
+    real = realism_report(reference.held_out_windows, reference, simulator=simulator)
+    windows = model.sample(cfg.windows, generator=torch.Generator().manual_seed(cfg.seed))
+    synthetic = realism_report(windows, reference, simulator=simulator)
+    thresholds = RealismThresholds()
+    result = {"config": asdict(cfg), "model_config": model.config.to_dict(), "model_layout": model.layout.to_dict(),
+              "model_step": model.step, "thresholds": asdict(thresholds), "real": real.summary(),
+              "synthetic": synthetic.summary(), "failures": synthetic.failures(thresholds), "guided": {}}
+    for uid in cfg.policies:
+        actor = load_behaviour_actors(Path(cfg.vault) / "policies", uid)
+        for scale in tqdm(cfg.scales, desc=f"guided by {uid}"):
+            guidance = PolicyGuidance(actor, scale=scale)
+            pool = model.sample(cfg.guided_windows, guidance=guidance if scale > 0 else None,
+                                generator=torch.Generator().manual_seed(cfg.seed + 1))
+            rep = realism_report(pool, reference, simulator=simulator, guidance=guidance, layout=model.layout)
+            result["guided"].setdefault(uid, {})[str(scale)] = rep.summary()
+    result["seconds"] = time.perf_counter() - t0
+    out = Path(cfg.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "realism.json").write_text(json.dumps(result, indent=1))
+    plot_report(result, out / "realism.png")
+    print(json.dumps({"real": real.headline(), "synthetic": synthetic.headline(), "failures": result["failures"]}))
+    if cfg.check and result["failures"]:
+        print("realism check failed: " + "; ".join(result["failures"]), file=sys.stderr)
+        raise SystemExit(1)
+    return result
+
+
+def plot_report(result: dict, path: Path) -> None:
+    """Per-dim state error, lag-1 autocorrelation and marginal distances: synthetic against real."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    syn, real = result["synthetic"], result["real"]
+    fig, axes = plt.subplots(1, 3, figsize=(16, 4))
+    dims = range(len(syn["temporal"]["lag1"]))
+    if syn["physics"]:
+        axes[0].bar([d - 0.2 for d in dims], syn["physics"]["state_error_per_dim"], 0.4, label="synthetic")
+        axes[0].bar([d + 0.2 for d in dims], real["physics"]["state_error_per_dim"], 0.4, label="real (held out)")
+        axes[0].set_title(f"one-step state error (RMS {syn['physics']['state_error_rms']:.3f} std)")
+        axes[0].set_xlabel("state dim")
+        axes[0].set_ylabel("RMS error / data std")
+        axes[0].legend()
+    axes[1].plot(dims, syn["temporal"]["lag1"], "o-", label="synthetic")
+    axes[1].plot(dims, syn["temporal"]["data_lag1"], "s--", label="data")
+    axes[1].set_title("lag-1 autocorrelation per state channel")
+    axes[1].set_xlabel("state dim")
+    axes[1].legend()
+    names = syn["marginal"]["channels"]
+    axes[2].bar(range(len(names)), syn["marginal"]["w1"], label="synthetic")
+    axes[2].plot(range(len(names)), real["marginal"]["w1"], "k.", label="real (held out)")
+    axes[2].set_title("per-channel W1 to the data (std units)")
+    axes[2].set_xlabel("channel (state | actions | reward)")
+    axes[2].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,147 @@
+"""The realism report: real windows are its floor, broken ones fail it, bad inputs are named.
+
+The fixture is random-action rollouts of the real 2HalfCheetah env (6 episodes of 60 steps), so
+nothing here needs ``../shared``; the shared Replay vault is checked too where it is present.
+"""
+
+import math
+from pathlib import Path
+
+import pytest
+import torch
+
+pytest.importorskip("gymnasium_robotics")
+
+from torchrl_coda.data.datasets import DEFAULT_VAULT  # noqa: E402
+from torchrl_coda.envs import make_mamujoco_env  # noqa: E402
+from torchrl_coda.envs.mamujoco_physics import MuJoCoSimulator, mamujoco_observation_index  # noqa: E402
+from torchrl_coda.realism import (  # noqa: E402
+    RealismReference,
+    RealismThresholds,
+    cut_windows,
+    held_out_split,
+    realism_report,
+)
+from torchrl_coda.realism.physics import PhysicsRealism  # noqa: E402
+
+H = 8
+
+
+@pytest.fixture(scope="module")
+def rollouts():
+    env = make_mamujoco_env(seed=0, max_steps=60)
+    torch.manual_seed(0)
+    parts = []
+    for k in range(6):
+        ro = env.rollout(60, break_when_any_done=True)
+        ro.set("episode", torch.full(ro.shape, k))
+        parts.append(ro)
+    env.close()
+    return torch.cat(parts)
+
+
+@pytest.fixture(scope="module")
+def reference(rollouts):
+    fit, held = held_out_split(rollouts, episodes=2)
+    return RealismReference.from_transitions(fit, held, H, observation_index=mamujoco_observation_index(),
+                                             bank_windows=500, statistic_windows=500, held_out_windows=100)
+
+
+@pytest.fixture(scope="module")
+def simulator():
+    return MuJoCoSimulator("HalfCheetah", "2x3")
+
+
+def _reshift(w):
+    """``("next", state)`` made consistent with the rows' new order (as a generator's windows are)."""
+    w = w.clone()
+    w.set(("next", "state"), torch.cat([w["state"][:, 1:], w["state"][:, -1:]], 1))
+    missing = torch.zeros(*w.shape, 1, dtype=torch.bool)
+    missing[:, -1] = True
+    w.set("next_missing", missing)
+    return w
+
+
+def test_held_out_split_spreads_the_episodes(rollouts):
+    fit, held = held_out_split(rollouts, episodes=2)
+    assert sorted(torch.unique(held["episode"]).tolist()) == [1, 4]
+    assert fit.shape[0] + held.shape[0] == rollouts.shape[0]
+    with pytest.raises(ValueError, match="hold out"):
+        held_out_split(rollouts, episodes=6)
+
+
+def test_real_windows_are_the_floor(reference, simulator):
+    rep = realism_report(reference.held_out_windows, reference, simulator=simulator)
+    assert rep.physics["state_error_rms"] < 1e-4 and rep.physics["state_error_p99"] < 1e-4
+    assert rep.physics["reward_error_rms"] < 1e-4
+    assert rep.consistency["rms"] == 0.0
+    assert math.isclose(rep.novelty["ratio"], 1.0)
+    assert rep.physics["transitions"] == reference.held_out_windows.shape[0] * H  # real windows: every successor known
+    assert len(rep.physics["state_error_per_dim"]) == 17 and len(rep.temporal["lag1"]) == 17
+
+
+@pytest.mark.parametrize("breakage", ["time_reversed", "agents_swapped", "actions_shuffled"])
+def test_broken_windows_fail_the_physics(reference, simulator, breakage):
+    w = reference.held_out_windows.clone()
+    if breakage == "time_reversed":
+        w = _reshift(w[:, torch.arange(H - 1, -1, -1)])
+    elif breakage == "agents_swapped":
+        w.set(("agent", "action"), w["agent", "action"].flip(-2))
+    else:
+        w.set(("agent", "action"), w["agent", "action"][torch.randperm(w.shape[0], generator=torch.Generator().manual_seed(0))])
+    rep = realism_report(w, reference, simulator=simulator)
+    assert rep.physics["state_error_rms"] >= 0.5, rep.physics["state_error_rms"]
+    assert any(f.startswith("state_error") for f in rep.failures(RealismThresholds()))
+
+
+def test_copies_of_the_training_data_score_zero_novelty(rollouts, reference, simulator):
+    fit, _ = held_out_split(rollouts, episodes=2)
+    copies = cut_windows(fit, H, 50)
+    rep = realism_report(copies, reference, simulator=simulator)
+    assert rep.novelty["ratio"] < 0.05 and rep.failures() == ["novelty_ratio = %.4g, needs >= 0.9" % rep.novelty["ratio"]]
+
+
+def test_physics_realism_scores_each_trajectory(reference, simulator):
+    from torchrl_coda.data.trajectories import TrajectoryLayout
+
+    layout = TrajectoryLayout.from_tensordict(reference.held_out_windows.reshape(-1))
+    x = layout.to_channels(reference.held_out_windows[:4])
+    broken = x.clone()
+    broken[2:, layout.action_channels] = -broken[2:, layout.action_channels]
+    score = PhysicsRealism(simulator, layout, reference.state_std)(broken)
+    assert score.shape == (4,) and bool((score[:2] < 1e-4).all()) and bool((score[2:] > 0.05).all())
+
+
+def test_bad_inputs_name_the_field(reference, simulator, rollouts):
+    with pytest.raises(KeyError, match="state"):
+        realism_report(reference.held_out_windows.exclude("state"), reference, simulator=simulator)
+    with pytest.raises(ValueError, match="H = 8"):
+        realism_report(reference.held_out_windows[:, :4], reference)
+    with pytest.raises(ValueError, match="cannot set the simulator state"):
+        MuJoCoSimulator("Swimmer", "2x1")
+    with pytest.raises(ValueError, match="not a MaMuJoCo env"):
+        from torchrl_coda.envs import make_polynomial_env
+
+        MuJoCoSimulator.from_env(make_polynomial_env("multiplication"))
+    wrong = [list(reversed(row)) for row in mamujoco_observation_index()]
+    fit, held = held_out_split(rollouts, episodes=2)
+    with pytest.raises(ValueError, match="observation map does not hold.*'agent', 'observation'"):
+        RealismReference.from_transitions(fit, held, H, observation_index=wrong)
+
+
+def test_simulator_from_a_torchrl_env_knows_its_partition():
+    sim = MuJoCoSimulator.from_env(make_mamujoco_env())
+    assert (sim.scenario, sim.agent_conf, sim.state_dim) == ("HalfCheetah", "2x3", 17)
+
+
+@pytest.mark.skipif(not Path(DEFAULT_VAULT).exists(), reason="the shared vaults are not here")
+def test_shared_replay_vault_replays_exactly(simulator):
+    from torchrl_coda.realism import vault_transitions
+
+    fit, held = held_out_split(vault_transitions(DEFAULT_VAULT, "Replay"), episodes=5)
+    ref = RealismReference.from_transitions(fit, held, 21, observation_index=mamujoco_observation_index(),
+                                            bank_windows=2000, held_out_windows=300)
+    rep = realism_report(ref.held_out_windows, ref, simulator=simulator)
+    assert rep.physics["state_error_rms"] < 1e-4 and rep.consistency["rms"] == 0.0
+    rev = _reshift(ref.held_out_windows[:, torch.arange(20, -1, -1)])
+    assert realism_report(rev, ref, simulator=simulator).physics["state_error_rms"] >= 0.5

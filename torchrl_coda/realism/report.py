@@ -1,0 +1,158 @@
+"""``realism_report``: one function for real and synthetic windows (real ones are its floor).
+
+Sections (each a dict in :meth:`RealismReport.summary`):
+
+* ``physics`` (with a simulator): one-step re-simulation, state error RMS / median / p99 and per
+  dim in data std, reward error RMS in reward units and relative to the per-step reward std
+  (:mod:`torchrl_coda.realism.physics`);
+* ``consistency`` (with an observation map): each agent's observation against its state entries;
+* ``temporal``: lag-1 autocorrelation per state channel against the data's, step-size ratios;
+* ``marginal``: 1-D Wasserstein distance per channel (state, actions, reward), std units;
+* ``novelty``: median nearest-neighbour distance to the training windows, against the held-out
+  real windows' (``ratio`` ~1 for new real-looking windows, ~0 for copies of the data);
+* ``on_policy`` (with a policy): the Gaussian-surrogate log-likelihood per action entry
+  (:func:`~torchrl_coda.diffusion.guidance.pool_log_likelihood`, the refresh schedule's scoring).
+
+:class:`RealismThresholds` holds the pass marks of a generator; :meth:`RealismReport.failures`
+lists the ones a report misses.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+from tensordict import TensorDictBase
+
+from torchrl_coda.realism.physics import physics_errors, summarise_physics
+from torchrl_coda.realism.reference import RealismReference, window_features
+from torchrl_coda.realism.statistics import (
+    lag1_autocorrelation,
+    nearest_neighbour_distance,
+    observation_mismatch,
+    step_std,
+    wasserstein_1d,
+)
+
+
+@dataclass
+class RealismThresholds:
+    """Pass marks of a generator (unguided windows; units as in the module docstring).
+
+    Args:
+        state_error: max one-step state error RMS (data std).
+        reward_error: max reward error RMS as a fraction of the per-step reward std.
+        observation_mismatch: max observation-vs-state RMS (data std).
+        lag1: max |lag-1 autocorrelation - the data's| on every state channel.
+        novelty_ratio: min median-NN ratio against held-out real windows.
+    """
+
+    state_error: float = 0.25
+    reward_error: float = 0.25
+    observation_mismatch: float = 0.05
+    lag1: float = 0.1
+    novelty_ratio: float = 0.9
+
+
+@dataclass
+class RealismReport:
+    """The sections of a report (plain dicts of floats and lists, JSON-ready)."""
+
+    windows: int
+    physics: dict | None = None
+    consistency: dict | None = None
+    temporal: dict = field(default_factory=dict)
+    marginal: dict = field(default_factory=dict)
+    novelty: dict = field(default_factory=dict)
+    on_policy: dict | None = None
+
+    def summary(self) -> dict:
+        return asdict(self)
+
+    def headline(self) -> dict:
+        """The numbers the thresholds judge, flat."""
+        out = {}
+        if self.physics:
+            out["state_error"] = self.physics["state_error_rms"]
+            out["reward_error_rel"] = self.physics["reward_error_rel"]
+        if self.consistency:
+            out["observation_mismatch"] = self.consistency["rms"]
+        out["lag1_max_diff"] = self.temporal.get("lag1_max_abs_diff")
+        out["w1_mean"] = self.marginal.get("w1_mean")
+        out["novelty_ratio"] = self.novelty.get("ratio")
+        if self.on_policy:
+            out["log_likelihood"] = self.on_policy["log_likelihood_per_entry"]
+        return out
+
+    def failures(self, thresholds: RealismThresholds | None = None) -> list[str]:
+        """The thresholds this report misses, one line each (empty: it passes)."""
+        t = thresholds or RealismThresholds()
+        h, bad = self.headline(), []
+        checks = [("state_error", t.state_error, "<="), ("reward_error_rel", t.reward_error, "<="),
+                  ("observation_mismatch", t.observation_mismatch, "<="), ("lag1_max_diff", t.lag1, "<="),
+                  ("novelty_ratio", t.novelty_ratio, ">=")]
+        for name, limit, op in checks:
+            if h.get(name) is None:
+                continue
+            ok = h[name] <= limit if op == "<=" else h[name] >= limit
+            if not ok:
+                bad.append(f"{name} = {h[name]:.4g}, needs {op} {limit}")
+        return bad
+
+
+def realism_report(windows: TensorDictBase, reference: RealismReference, *, simulator=None,
+                   guidance=None, layout=None) -> RealismReport:
+    """Judge ``[n, H]`` windows (real or synthetic) against a reference.
+
+    Args:
+        windows: transitions ``[n, H]`` in the DESIGN §3 layout (a model's ``sample`` output, or
+            real windows such as ``reference.held_out_windows``); steps whose successor is
+            unknown (``"mask"`` False, ``"next_missing"`` True) are left out of the physics.
+        reference: the data's statistics (:class:`RealismReference`).
+        simulator: a :class:`~torchrl_coda.envs.mamujoco_physics.MuJoCoSimulator` for the
+            physics section (``None``: no physics).
+        guidance: a :class:`~torchrl_coda.diffusion.guidance.PolicyGuidance` whose policy
+            scores the windows' actions (``None``: no on-policy section); needs ``layout``.
+        layout: the model's :class:`~torchrl_coda.data.trajectories.TrajectoryLayout`.
+
+    Raises:
+        KeyError: windows without a state (physics and every state statistic need it).
+        ValueError: windows of another horizon than the reference's.
+    """
+    keys = reference.keys
+    if windows.batch_dims != 2 or windows.shape[1] != reference.horizon:
+        raise ValueError(f"windows must be [n, H = {reference.horizon}], got batch {list(windows.shape)}")
+    if keys.state not in windows.keys():
+        raise KeyError(f"the windows have no global state {keys.state!r}: the realism report needs it")
+    report = RealismReport(windows=int(windows.shape[0]))
+    if simulator is not None:
+        report.physics = summarise_physics(physics_errors(windows, simulator, reference.state_std, keys),
+                                           reference.reward_std)
+    if reference.observation_index is not None:
+        err = observation_mismatch(windows.get(keys.observation).double().cpu(),
+                                   windows.get(keys.state).double().cpu(), reference.observation_index,
+                                   reference.state_std)
+        report.consistency = {"rms": float(err.pow(2).mean().sqrt()), "max": float(err.abs().max())}
+    feats = window_features(windows, keys, reference.feature_mean, reference.feature_std)
+    s = reference.state_dim
+    lag1 = lag1_autocorrelation(feats)
+    diff = (lag1 - reference.data_lag1)[:s]
+    report.temporal = {
+        "lag1": lag1[:s].tolist(), "data_lag1": reference.data_lag1[:s].tolist(),
+        "lag1_max_abs_diff": float(diff.abs().max()), "lag1_worst_channel": reference.feature_names[int(diff.abs().argmax())],
+        "step_std_ratio": (step_std(feats) / reference.data_step_std.clamp_min(1e-9))[:s].tolist(),
+    }
+    w1 = wasserstein_1d(feats.reshape(-1, feats.shape[-1]), reference.data_marginals)
+    report.marginal = {"w1": w1.tolist(), "w1_mean": float(w1.mean()), "w1_max": float(w1.max()),
+                       "channels": reference.feature_names}
+    nn = nearest_neighbour_distance(feats.flatten(1), reference.bank)
+    floor = float(reference.held_out_nn.median())
+    report.novelty = {"nn_median": float(nn.median()), "held_out_nn_median": floor,
+                      "ratio": float(nn.median()) / max(floor, 1e-12)}
+    if guidance is not None:
+        if layout is None:
+            raise ValueError("the on-policy section needs the model's layout (layout=model.layout)")
+        from torchrl_coda.diffusion.guidance import pool_log_likelihood
+
+        report.on_policy = {"log_likelihood_per_entry": pool_log_likelihood(guidance, windows, layout)}
+    return report
+
