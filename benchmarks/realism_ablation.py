@@ -3,7 +3,7 @@
     OMP_NUM_THREADS=1 python benchmarks/realism_ablation.py --variants obs_derived_w64 --out benchmarks/results/realism_ablation.json
 
 Every variant fits a model on the same vault (Replay by default) from the same weight seed and
-batch stream on one thread, then samples 1000 unguided windows from fixed seeds and runs
+batch stream on one thread, then samples 1000 unguided windows from each of the seeds 0, 1, 2 and runs
 :func:`torchrl_coda.realism.realism_report` on them (physics re-simulation, reward, observation
 map, temporal statistics, novelty against 5 held-out episodes). Results are appended to the JSON
 as they finish (resumable: a variant already in the JSON is skipped, a fit interrupted midway
@@ -14,6 +14,7 @@ Variants are named overrides of :data:`BASE` (``VARIANTS``); ``--list`` prints t
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -40,17 +41,52 @@ VARIANTS: dict[str, dict] = {
     "std_w64_levels3": {"unet": {"dim": 64, "dim_mults": [1, 2, 4]}, "fit_steps": 4000,
                         "observations": "derived", "normalizer": "standard"},
     "std_w64_8k": {"unet": {"dim": 64}, "fit_steps": 8000, "observations": "derived", "normalizer": "standard"},
+    "std_w64_cosine": {"unet": {"dim": 64}, "fit_steps": 4000, "observations": "derived", "normalizer": "standard",
+                       "lr_schedule": "cosine"},
+    "std_w96": {"unet": {"dim": 96}, "fit_steps": 4000, "observations": "derived", "normalizer": "standard"},
+    "std_w64_b512": {"unet": {"dim": 64}, "fit_steps": 4000, "observations": "derived", "normalizer": "standard",
+                     "batch_size": 512},
+    # sampling only (the 8000-step model, refitted by nobody): churn only below sigma = S_max, so that
+    # the high-noise steps, where a window's mode is chosen, stay deterministic
+    "std_w64_8k_ode": {"reuse": "std_w64_8k", "sampler": {"S_churn": 0.0}},
+    "std_w64_8k_smax5": {"reuse": "std_w64_8k", "sampler": {"S_max": 5.0}},
+    # EDM's P_mean = -1.2 is for sigma_data = 0.5; the same noise levels relative to sigma_data ~ 1
+    "std_w64_pmean": {"unet": {"dim": 64}, "fit_steps": 4000, "observations": "derived", "normalizer": "standard",
+                      "loss": {"P_mean": -0.5}},
+    "std_w64_8k_cosine": {"unet": {"dim": 64}, "fit_steps": 8000, "observations": "derived", "normalizer": "standard",
+                          "lr_schedule": "cosine"},
+    "std_w64_8k_cosine_smax5": {"reuse": "std_w64_8k_cosine", "sampler": {"S_max": 5.0}},
+    "std_w64_16k_cosine": {"unet": {"dim": 64}, "fit_steps": 16000, "observations": "derived",
+                           "normalizer": "standard", "lr_schedule": "cosine"},
+    "std_w64_16k_cosine_smax5": {"reuse": "std_w64_16k_cosine", "sampler": {"S_max": 5.0}},
+    "std_w64_cosine_smax5": {"reuse": "std_w64_cosine", "sampler": {"S_max": 5.0}},
+    # the shipped default: the model mamujoco_fit_diffusion.py fits with no flags (read from its path)
+    "default": {"model": "runs/mamujoco/diffusion/{dataset}.pt", "unet": {"dim": 64}, "fit_steps": 8000,
+                "observations": "derived", "normalizer": "standard", "lr_schedule": "cosine",
+                "loss": {"P_mean": -0.5}, "sampler": {"S_max": 5.0}},
+    # the full-channel path (49 channels) with the z-score normaliser: what deriving observations adds
     "w64_standard": {"unet": {"dim": 64}, "fit_steps": 4000, "normalizer": "standard"},
 }
 
 
+SEEDS = (0, 1, 2)  # each variant's report: 1000 windows from each seed; the table shows the mean
+
+
 def variant_config(name: str) -> tuple[DiffusionConfig, dict]:
-    """The variant's ``DiffusionConfig`` and its fit settings (``fit_steps``, ``observations``)."""
+    """The variant's ``DiffusionConfig`` and its fit settings (``fit_steps``, ``observations``, ``reuse``).
+
+    A variant with ``"reuse": other`` samples ``other``'s fitted model with its own sampler settings.
+    """
     if name not in VARIANTS:
         raise SystemExit(f"unknown variant {name!r}; known: {', '.join(VARIANTS)}")
-    merged = {**BASE, **VARIANTS[name]}
-    merged["unet"] = {**BASE["unet"], **VARIANTS[name].get("unet", {})}
+    own = dict(VARIANTS[name])
+    reuse = own.pop("reuse", None)
+    parent = VARIANTS[reuse] if reuse else {}
+    merged = {**BASE, **parent, **own}
+    for sub in ("unet", "sampler", "loss"):
+        merged[sub] = {**BASE.get(sub, {}), **parent.get(sub, {}), **own.get(sub, {})}
     fit = {k: merged.pop(k) for k in ("fit_steps", "observations")}
+    fit["reuse"], fit["model"] = reuse, merged.pop("model", None)
     return DiffusionConfig.from_dict(merged), fit
 
 
@@ -64,6 +100,10 @@ def main(argv=None) -> None:
     p.add_argument("--out", default="benchmarks/results/realism_ablation.json", help="results JSON")
     p.add_argument("--list", action="store_true", help="print the variants and exit")
     p.add_argument("--fit-only", action="store_true", help="fit (or finish fitting) the variants, report nothing")
+    p.add_argument("--plot", default="benchmarks/results/realism_ablation.png",
+                   help="PNG of the error against fit seconds (written after every variant)")
+    p.add_argument("--docs", default="docs/realism.md",
+                   help="markdown page whose ablation table (between its markers) is rewritten from the JSON")
     args = p.parse_args(argv)
     if args.list:
         for name in VARIANTS:
@@ -82,7 +122,12 @@ def main(argv=None) -> None:
             print(f"{name}: done already", file=sys.stderr)
             continue
         config, fit = variant_config(name)
-        path = Path(args.runs) / f"{args.dataset}-{name}.pt"
+        path = Path(args.runs) / f"{args.dataset}-{fit['reuse'] or name}.pt"
+        if fit["model"]:  # a model fitted elsewhere (its record beside it holds the fit seconds)
+            path = Path(fit["model"].format(dataset=args.dataset))
+            if not path.with_suffix(".json").exists():
+                raise SystemExit(f"variant {name}: fit {path} first (python examples/mamujoco_fit_diffusion.py "
+                                 f"--dataset {args.dataset})")
         path.parent.mkdir(parents=True, exist_ok=True)
         timing = path.with_suffix(".json")
         if not timing.exists():
@@ -106,16 +151,88 @@ def main(argv=None) -> None:
                                                           observation_index=mamujoco_observation_index())
             simulator = MuJoCoSimulator("HalfCheetah", "2x3")
         model = TrajectoryDiffusion.load(path)
+        model.config = dataclasses.replace(model.config, sampler=config.sampler)  # a variant may sample differently
         fit_seconds = json.loads(timing.read_text())["fit_seconds"]
-        windows = model.sample(args.windows, generator=torch.Generator().manual_seed(0))
-        report = realism_report(windows, reference, simulator=simulator)
+        reports = [realism_report(model.sample(args.windows, generator=torch.Generator().manual_seed(seed)),
+                                  reference, simulator=simulator) for seed in SEEDS]
+        headlines = [r.headline() for r in reports]
+        mean = {k: sum(h[k] for h in headlines) / len(headlines) for k in headlines[0] if headlines[0][k] is not None}
+        report = reports[0]
         results["variants"][name] = {"overrides": VARIANTS[name], "config": model.config.to_dict(),
                                      "observations": fit["observations"], "fit_steps": fit["fit_steps"],
-                                     "fit_seconds": fit_seconds, "report": report.summary()}
+                                     "fit_seconds": fit_seconds, "seeds": list(SEEDS), "headlines": headlines,
+                                     "headline_mean": mean, "failures": _failures(mean),
+                                     "report": report.summary()}
         results["machine"] = {"cpu": _cpu_name(), "threads": 1, "matmul_gflops": _matmul_rate()}
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(results, indent=1))
-        print(name, json.dumps(report.headline()), f"fit {fit_seconds:.0f} s", flush=True)
+        print(name, json.dumps({k: round(v, 4) for k, v in mean.items()}), f"fit {fit_seconds:.0f} s", flush=True)
+    if results["variants"] and not args.fit_only:
+        plot_ablation(results, Path(args.plot))
+        write_table(results, Path(args.docs))
+
+
+COLUMNS = [("state_error", "state error (std)", "{:.3f}"), ("reward_error_rel", "reward error / reward std", "{:.3f}"),
+           ("observation_mismatch", "obs mismatch (std)", "{:.3f}"), ("lag1_max_diff", "max lag-1 diff", "{:.3f}"),
+           ("novelty_ratio", "novelty ratio", "{:.2f}"), ("w1_mean", "mean W1 (std)", "{:.3f}")]
+TABLE_START, TABLE_END = "<!-- realism ablation table: written by benchmarks/realism_ablation.py -->", "<!-- end of table -->"
+
+
+def table_markdown(results: dict) -> str:
+    """The ablation as a markdown table, one row per variant in the order of :data:`VARIANTS`."""
+    head = "| variant | change | fit steps x batch | width | fit (s, 1 thread) | " + " | ".join(c[1] for c in COLUMNS) + " |"
+    lines = [head, "|" + "---|" * (5 + len(COLUMNS))]
+    for name in [n for n in VARIANTS if n in results["variants"]]:
+        v = results["variants"][name]
+        cfg, head_numbers = v["config"], v["headline_mean"]
+        cells = [fmt.format(head_numbers[k]) if head_numbers.get(k) is not None else "–" for k, _, fmt in COLUMNS]
+        change = ", ".join(f"{k}={json.dumps(x)}" for k, x in v["overrides"].items()) or "(the previous default)"
+        lines.append(f"| `{name}` | {change} | {v['fit_steps']} x {cfg['batch_size']} | {cfg['unet']['dim']} "
+                     f"| {v['fit_seconds']:.0f} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _failures(headline: dict) -> list[str]:
+    from torchrl_coda.realism import threshold_failures
+
+    return threshold_failures(headline)  # the thresholds applied to the seeds' mean
+
+
+def write_table(results: dict, docs: Path) -> None:
+    """Rewrite the table between the markers of ``docs`` (the page must already hold them)."""
+    if not docs.exists():
+        return
+    text = docs.read_text()
+    if TABLE_START not in text or TABLE_END not in text:
+        return
+    before, rest = text.split(TABLE_START, 1)
+    after = rest.split(TABLE_END, 1)[1]
+    docs.write_text(before + TABLE_START + "\n" + table_markdown(results) + "\n" + TABLE_END + after)
+
+
+def plot_ablation(results: dict, path: Path) -> None:
+    """One-step state error and reward error against fit seconds, one point per variant."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
+    for ax, key, label in ((axes[0], "state_error", "one-step state error (data std)"),
+                           (axes[1], "reward_error_rel", "reward error / per-step reward std")):
+        for name, v in results["variants"].items():
+            value = v["headline_mean"].get(key)
+            if value is None:
+                continue
+            ax.plot(v["fit_seconds"], value, "o")
+            ax.annotate(name, (v["fit_seconds"], value), fontsize=7, xytext=(3, 3), textcoords="offset points")
+        ax.axhline(0.25, color="grey", ls=":", lw=1, label="threshold 0.25")
+        ax.set(xlabel="fit seconds (1 thread)", ylabel=label, yscale="log", title=label)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _cpu_name() -> str:

@@ -221,15 +221,27 @@ def k_diffusion_heun(kds, denoiser, shape: tuple, sigmas32: torch.Tensor, s, dev
     return run
 
 
-def benchmark_model(n: int, horizon: int, device: torch.device):
+def benchmark_model(n: int, horizon: int, device: torch.device, network: str = "paper"):
     """``(layout, config, model)``: the benchmark's 2HalfCheetah-shaped ``TrajectoryDiffusion``.
 
-    Paper defaults (width 16, 2 levels, N = 40), ``sample_batch_size = n``. Untrained, but its
-    weights are perturbed (seeded) so that the zero-initialised output layer is not zero, and its
-    normaliser is fitted on stand-in data (actions in bounds).
+    ``network="paper"``: paper defaults (width 16, 2 levels, N = 40, all 49 channels);
+    ``"mamujoco"``: the MaMuJoCo generator's defaults (``MaMuJoCoTrainConfig``'s ``diffusion_*``:
+    width 64, z-score normaliser, observations derived from the state, 25 channels).
+    ``sample_batch_size = n``. Untrained, but its weights are perturbed (seeded) so that the
+    zero-initialised output layer is not zero, and its normaliser is fitted on stand-in data
+    (actions in bounds).
     """
-    layout = TrajectoryLayout(n_agents=2, obs_dim=12, action_dim=3, state_dim=17)
-    config = DiffusionConfig(horizon=horizon, sample_batch_size=n)
+    index = None
+    if network == "mamujoco":
+        from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig, diffusion_config
+
+        config = dataclasses.replace(diffusion_config(MaMuJoCoTrainConfig(seq_len=horizon - 1)), sample_batch_size=n)
+        index = [[4, 13, 3, 12, 2, 11, 5, 0, 1, 8, 9, 10], [7, 16, 6, 15, 5, 14, 2, 0, 1, 8, 9, 10]]
+    elif network == "paper":
+        config = DiffusionConfig(horizon=horizon, sample_batch_size=n)
+    else:
+        raise ValueError(f"unknown --network {network!r}: 'paper' or 'mamujoco'")
+    layout = TrajectoryLayout(n_agents=2, obs_dim=12, action_dim=3, state_dim=17, observation_index=index)
     model = TrajectoryDiffusion(layout, config, device=device, seed=0).eval()
     with torch.no_grad():
         gen = torch.Generator().manual_seed(1)
@@ -253,6 +265,8 @@ def main() -> dict:
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--autocast", default=None, choices=["bfloat16"],
                    help="also time unguided/guided sampling with DiffusionConfig(autocast=...) (rows *_bf16)")
+    p.add_argument("--network", default="paper", choices=["paper", "mamujoco"],
+                   help="paper: width 16, 49 channels; mamujoco: the MaMuJoCo generator's defaults (width 64, 25 channels)")
     p.add_argument("--out", default="benchmarks/results/sampler.json")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
@@ -261,7 +275,7 @@ def main() -> dict:
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     load_before = os.getloadavg()
 
-    layout, config, model = benchmark_model(args.n, args.horizon, device)
+    layout, config, model = benchmark_model(args.n, args.horizon, device, args.network)
     actor = GRUActor(GRUActorConfig(n_agents=2, obs_dim=12, action_dim=3)).to(device)
     guidance = PolicyGuidance(actor, scale=0.6)
     kds, kd_note = import_k_diffusion_sampling()
@@ -429,7 +443,7 @@ def main() -> dict:
                   "max_abs_diff_network_vs_reference": max_diff,
                   "autocast": args.autocast,
                   "bf16_vs_fp32_samples": bf16_vs_fp32 if mixed is not None else None},
-        "shape": {"n": n, "channels": c, "horizon": h, "sampler_steps": s.num_steps, "network_calls": calls,
+        "shape": {"network": args.network, "n": n, "channels": c, "horizon": h, "sampler_steps": s.num_steps, "network_calls": calls,
                   "guided_steps": guided_steps, "shards_on_threads": shards if "unguided_shards" in times else None,
                   "unet_dim": config.unet.dim,
                   "unet_levels": len(config.unet.dim_mults), "parameters": sum(q.numel() for q in net.parameters())},

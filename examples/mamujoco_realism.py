@@ -2,14 +2,14 @@
 
     python examples/mamujoco_realism.py --model runs/mamujoco/diffusion/Replay.pt --out outputs/realism --check
 
-Samples ``--windows`` unguided windows from fixed seeds and runs the realism report on them and,
+Samples ``--windows`` unguided windows from each of ``--seeds`` and runs the realism report on them and,
 as its floor, on real windows of the held-out episodes: one-step re-simulation in MuJoCo
 (state error in data std, reward error), each agent's observation against MaMuJoCo's map of the
 state, lag-1 autocorrelation and step sizes per state channel, per-channel Wasserstein distances
 and novelty against the training windows. ``--policies Good Medium`` adds pools guided by the
 vault's behaviour actors at each of ``--scales``. Writes ``realism.json`` and ``realism.png`` to
-``--out``; with ``--check`` it exits 1 when the unguided windows miss a threshold
-(:class:`~torchrl_coda.realism.RealismThresholds`).
+``--out``; with ``--check`` it exits 1 when the unguided windows' mean over the seeds misses a
+threshold (:class:`~torchrl_coda.realism.RealismThresholds`).
 """
 
 from __future__ import annotations
@@ -27,8 +27,15 @@ from torchrl_coda import PolicyGuidance, TrajectoryDiffusion
 from torchrl_coda.cli import config_from_args
 from torchrl_coda.envs.mamujoco_physics import MuJoCoSimulator, mamujoco_observation_index
 from torchrl_coda.modules.behaviour_actors import load_behaviour_actors
-from torchrl_coda.realism import RealismReference, RealismThresholds, held_out_split, realism_report, vault_transitions
-from torchrl_coda.train.mamujoco import DEFAULT_VAULT
+from torchrl_coda.realism import (
+    RealismReference,
+    RealismThresholds,
+    held_out_split,
+    realism_report,
+    threshold_failures,
+    vault_transitions,
+)
+from torchrl_coda.data.datasets import DEFAULT_VAULT
 
 
 @dataclass
@@ -39,8 +46,8 @@ class RealismConfig:
         model: the fitted ``TrajectoryDiffusion`` checkpoint.
         vault: the vault folder the model was fitted on.
         dataset: the vault uid (``Replay``, ``Medium``, ...).
-        windows: unguided windows sampled for the report.
-        seed: seed of the sampler's noise.
+        windows: unguided windows sampled for each seed's report.
+        seeds: seeds of the sampler's noise (one report each; the check reads their mean).
         held_out_episodes: episodes held out of the model's fit (the same split as the fit's).
         policies: behaviour actors of the vault (``policies/<uid>_actor_<i>.pt``) that guide extra pools.
         scales: guidance scales lambda of those pools.
@@ -54,7 +61,7 @@ class RealismConfig:
     vault: str = DEFAULT_VAULT
     dataset: str = "Replay"
     windows: int = 1000
-    seed: int = 0
+    seeds: tuple[int, ...] = (0, 1, 2)
     held_out_episodes: int = 5
     policies: tuple[str, ...] = ()
     scales: tuple[float, ...] = (0.0, 0.6, 1.0, 3.0, 10.0)
@@ -68,6 +75,8 @@ class RealismConfig:
             raise ValueError("--model is required: the checkpoint of a fitted TrajectoryDiffusion")
         if not Path(self.model).exists():
             raise ValueError(f"--model {self.model!r}: no such file")
+        if not self.seeds:
+            raise ValueError("--seeds needs at least one seed")
         for name in ("windows", "guided_windows", "threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
@@ -83,18 +92,21 @@ def main(argv=None) -> dict:
                                                   observation_index=mamujoco_observation_index())
     simulator = MuJoCoSimulator("HalfCheetah", "2x3")
     real = realism_report(reference.held_out_windows, reference, simulator=simulator)
-    windows = model.sample(cfg.windows, generator=torch.Generator().manual_seed(cfg.seed))
-    synthetic = realism_report(windows, reference, simulator=simulator)
+    reports = [realism_report(model.sample(cfg.windows, generator=torch.Generator().manual_seed(seed)), reference,
+                              simulator=simulator) for seed in tqdm(cfg.seeds, desc="unguided")]
+    headlines = [r.headline() for r in reports]
+    mean = {k: sum(h[k] for h in headlines) / len(headlines) for k in headlines[0] if headlines[0][k] is not None}
     thresholds = RealismThresholds()
     result = {"config": asdict(cfg), "model_config": model.config.to_dict(), "model_layout": model.layout.to_dict(),
               "model_step": model.step, "thresholds": asdict(thresholds), "real": real.summary(),
-              "synthetic": synthetic.summary(), "failures": synthetic.failures(thresholds), "guided": {}}
+              "synthetic": reports[0].summary(), "synthetic_headlines": headlines, "synthetic_mean": mean,
+              "failures": threshold_failures(mean, thresholds), "guided": {}}
     for uid in cfg.policies:
         actor = load_behaviour_actors(Path(cfg.vault) / "policies", uid)
         for scale in tqdm(cfg.scales, desc=f"guided by {uid}"):
             guidance = PolicyGuidance(actor, scale=scale)
             pool = model.sample(cfg.guided_windows, guidance=guidance if scale > 0 else None,
-                                generator=torch.Generator().manual_seed(cfg.seed + 1))
+                                generator=torch.Generator().manual_seed(cfg.seeds[0] + 1))
             rep = realism_report(pool, reference, simulator=simulator, guidance=guidance, layout=model.layout)
             result["guided"].setdefault(uid, {})[str(scale)] = rep.summary()
     result["seconds"] = time.perf_counter() - t0
@@ -102,7 +114,7 @@ def main(argv=None) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     (out / "realism.json").write_text(json.dumps(result, indent=1))
     plot_report(result, out / "realism.png")
-    print(json.dumps({"real": real.headline(), "synthetic": synthetic.headline(), "failures": result["failures"]}))
+    print(json.dumps({"real": real.headline(), "synthetic_mean": mean, "failures": result["failures"]}))
     if cfg.check and result["failures"]:
         print("realism check failed: " + "; ".join(result["failures"]), file=sys.stderr)
         raise SystemExit(1)

@@ -36,7 +36,6 @@ from pathlib import Path
 
 import torch
 from tensordict.nn import TensorDictModule
-from torch import nn
 from tqdm.auto import tqdm
 
 from torchrl_coda import DiffusionConfig, PolicyGuidance, TrajectoryDiffusion
@@ -46,6 +45,7 @@ from torchrl_coda.diffusion.guidance import policy_log_prob
 from torchrl_coda.diffusion.sampler import HeunSamplerConfig
 from torchrl_coda.envs import make_mamujoco_env
 from torchrl_coda.modules import GRUActor, GRUActorConfig
+from torchrl_coda.modules.behaviour_actors import load_behaviour_actors
 from torchrl_coda.replay.synthetic import AdaptiveScale, SyntheticConfig, SyntheticSource
 from torchrl_coda.utils import resolve_device
 
@@ -102,25 +102,11 @@ class ThroughNormaliser(PolicyGuidance):
 
 
 def behaviour_policy(folder: Path, uid: str = "Good") -> TensorDictModule | None:
-    """The dataset's deterministic actors (MLP 12 -> 128 -> 128 -> 3, tanh), one per agent."""
-    files = [folder / f"{uid}_actor_{i}.pt" for i in range(2)]
-    if not all(f.exists() for f in files):
+    """The dataset's deterministic actors (MLP 12 -> 128 -> 128 -> 3, tanh), one per agent (``None`` if absent)."""
+    try:
+        return load_behaviour_actors(folder, uid)
+    except FileNotFoundError:
         return None
-
-    class PerAgent(nn.Module):
-        def __init__(self):
-            super().__init__()
-            self.actors = nn.ModuleList()
-            for f in files:
-                net = nn.Sequential(nn.Linear(12, 128), nn.ReLU(), nn.Linear(128, 128), nn.ReLU(),
-                                    nn.Linear(128, 3), nn.Tanh())
-                net.load_state_dict(torch.load(f, weights_only=True))
-                self.actors.append(net)
-
-        def forward(self, obs):  # [*B, N, 12] -> [*B, N, 3]
-            return torch.stack([a(obs[..., i, :]) for i, a in enumerate(self.actors)], -2)
-
-    return TensorDictModule(PerAgent(), in_keys=[("agent", "observation")], out_keys=[("agent", "action")])
 
 
 def offline_data(cfg: Config):

@@ -145,3 +145,56 @@ def test_shared_replay_vault_replays_exactly(simulator):
     assert rep.physics["state_error_rms"] < 1e-4 and rep.consistency["rms"] == 0.0
     rev = _reshift(ref.held_out_windows[:, torch.arange(20, -1, -1)])
     assert realism_report(rev, ref, simulator=simulator).physics["state_error_rms"] >= 0.5
+
+
+def test_realism_example_writes_json_and_png_and_checks(tmp_path):
+    """examples/mamujoco_realism.py on a tiny vault of the real env and a model fitted on it."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    pytest.importorskip("tensorstore")
+    from torchrl_coda.data.vault import transitions_to_leaves, write_vault
+    from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig, fit_or_load_diffusion
+
+    root = tmp_path / "2halfcheetah.vlt"
+    env = make_mamujoco_env(seed=0, max_steps=30)
+    torch.manual_seed(0)
+    write_vault(root, "Tiny", transitions_to_leaves(env.rollout(180, break_when_any_done=False)))
+    cfg = MaMuJoCoTrainConfig(vault=str(root), dataset="Tiny", seq_len=5, out_dir=str(tmp_path / "runs"),
+                              diffusion_fit_steps=4, diffusion_width=8, sampler_steps=3,
+                              diffusion_held_out_episodes=2, diffusion_realism_every=0)
+    fit_or_load_diffusion(cfg, progress=False)
+    repo = Path(__file__).resolve().parents[1]
+    script = [sys.executable, str(repo / "examples" / "mamujoco_realism.py")]
+    args = ["--model", str(cfg.model_path()), "--vault", str(root), "--dataset", "Tiny", "--held-out-episodes", "2",
+            "--windows", "16", "--out", str(tmp_path / "out"), "--check"]
+    envvars = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(script + args, cwd=repo, env=envvars, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 1, proc.stderr[-3000:]  # a 4-step model misses the thresholds
+    assert "realism check failed: state_error" in proc.stderr
+    result = json.loads((tmp_path / "out" / "realism.json").read_text())
+    assert result["real"]["physics"]["state_error_rms"] < 1e-4
+    assert result["synthetic"]["physics"]["state_error_rms"] > 0.25 and result["failures"]
+    assert result["synthetic"]["windows"] == 16 and (tmp_path / "out" / "realism.png").stat().st_size > 10_000
+    bad = subprocess.run(script + ["--model", str(tmp_path / "absent.pt")], cwd=repo, env=envvars,
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and "no such file" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_ant_state_replays_and_its_observations_follow_the_map():
+    """4Ant: state = qpos[2:] | qvel | 78 contact forces; the simulator recomputes the forces."""
+    env = make_mamujoco_env("Ant", "4x2", seed=0, max_steps=40)
+    torch.manual_seed(0)
+    ro = env.rollout(40, break_when_any_done=True)
+    sim = MuJoCoSimulator.from_env(env)
+    assert (sim.scenario, sim.agent_conf, sim.state_dim) == ("Ant", "4x2", 105)
+    nxt = torch.as_tensor(sim.step(ro["state"], ro["agent", "action"]).next_state)
+    assert float((nxt - ro["next", "state"].double()).abs().max()) < 1e-4
+    index = mamujoco_observation_index("Ant", "4x2")
+    from torchrl_coda.realism.statistics import observation_mismatch
+
+    err = observation_mismatch(ro["agent", "observation"].double(), ro["state"].double(), index,
+                               ro["state"].double().std(0).clamp_min(1e-6))
+    assert len(index) == 4 and len(index[0]) == 42 and float(err.abs().max()) == 0.0

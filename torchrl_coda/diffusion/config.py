@@ -24,6 +24,8 @@ class DiffusionConfig:
         cond_dim: size of the CFG condition (0: unconditional model).
         cond_dropout: probability of dropping the condition in training (paper 0.1).
         lr: Adam learning rate (paper 1e-3 MaMuJoCo, 1e-2 polynomial games).
+        lr_schedule: ``"constant"`` (the paper's) or ``"cosine"``: ``lr * (1 + cos(pi k / K)) / 2``
+            at step k of a fit to K steps (a function of the step, so a resumed fit follows it).
         batch_size: training batch (paper 1000).
         grad_clip: max gradient norm (``None``: no clipping).
         ema_decay: decay of the weight EMA used for sampling.
@@ -50,6 +52,7 @@ class DiffusionConfig:
     cond_dim: int = 0
     cond_dropout: float = 0.1
     lr: float = 1e-3
+    lr_schedule: str = "constant"
     batch_size: int = 1000
     grad_clip: float | None = 1.0
     ema_decay: float = 0.999
@@ -68,6 +71,8 @@ class DiffusionConfig:
         if self.sigma_data is not None and not self.sigma_data > 0:
             raise ValueError(f"DiffusionConfig.sigma_data must be > 0 or None, got {self.sigma_data}")
         check_autocast(self.autocast)
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise ValueError(f"DiffusionConfig.lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
         if self.normalizer not in ("cdf", "standard"):
             raise ValueError(f"DiffusionConfig.normalizer must be 'cdf' or 'standard', got {self.normalizer!r}")
         for name in ("lr", "batch_size", "sample_batch_size", "trace_min_batch"):

@@ -353,6 +353,7 @@ def fit_distributed(
                     local += float(loss.detach())
             if model.config.grad_clip is not None:
                 torch.nn.utils.clip_grad_norm_(model.denoiser.parameters(), model.config.grad_clip)
+            model.set_learning_rate()
             model.optimizer.step()
             model.ema.update_parameters(model.denoiser)
             model.step += 1

@@ -407,10 +407,24 @@ class TrajectoryDiffusion(torch.nn.Module):
         loss.backward()
         if self.config.grad_clip is not None:
             torch.nn.utils.clip_grad_norm_(self.denoiser.parameters(), self.config.grad_clip)
+        self.set_learning_rate()
         self.optimizer.step()
         self.ema.update_parameters(self.denoiser)
         self.step += 1
         return float(loss.detach())
+
+    def learning_rate(self) -> float:
+        """The Adam learning rate of the next step under ``config.lr_schedule``."""
+        if self.config.lr_schedule == "constant" or not self._fit_target:
+            return self.config.lr
+        progress = min(self.step / self._fit_target, 1.0)
+        return self.config.lr * 0.5 * (1.0 + math.cos(math.pi * progress))
+
+    def set_learning_rate(self) -> None:
+        """Write :meth:`learning_rate` into the optimiser (before each step of a fit)."""
+        lr = self.learning_rate()
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
 
     # ------------------------------------------------------------------ sampling
     @torch.no_grad()

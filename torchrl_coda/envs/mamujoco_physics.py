@@ -12,7 +12,10 @@ The left-out root position does not enter the dynamics (it is translation invari
 ``set_state(qpos=[0, state[:nq-1]], qvel=state[...])`` (Ant: two zeros) puts the simulator in
 the state a window claims; stepping it with the window's joint action gives the true next state
 and reward. Contact forces are outputs of a step, not inputs: they are recomputed by the step,
-never set. Each agent's observation is a fixed subset of the state
+never set. HalfCheetah's reward is reproduced exactly (its forward term reads ``qpos[0]``); Ant's
+forward term reads the torso's body position, which MuJoCo leaves one substep behind ``qpos``
+after a step, while ``set_state`` recomputes it: its re-simulated reward differs from the env's by
+that lag (about 0.03 on random rollouts), its next state does not. Each agent's observation is a fixed subset of the state
 (:func:`mamujoco_observation_index`; with ``agent_obsk = 1`` and the tasks above, for every row).
 """
 

@@ -9,6 +9,7 @@ README). :func:`load_behaviour_actors` stacks them into one ``TensorDictModule``
 
 from __future__ import annotations
 
+import pickle
 from pathlib import Path
 
 import torch
@@ -61,6 +62,6 @@ def load_behaviour_actors(folder: str | Path, uid: str = "Good") -> TensorDictMo
     for f in files:
         try:
             nets.append(_mlp_from_state_dict(torch.load(f, weights_only=True, map_location="cpu")))
-        except (RuntimeError, KeyError, ValueError, AttributeError) as err:
+        except (RuntimeError, KeyError, ValueError, AttributeError, pickle.UnpicklingError) as err:
             raise ValueError(f"{f} is not a behaviour actor (an MLP state dict): {err}") from err
     return TensorDictModule(PerAgentMLP(nets), in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "action")])

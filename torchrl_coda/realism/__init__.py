@@ -8,7 +8,7 @@ realism check as a callable.
 from torchrl_coda.realism.data import held_out_split, vault_transitions
 from torchrl_coda.realism.physics import known_successor, physics_errors, summarise_physics
 from torchrl_coda.realism.reference import RealismReference, cut_windows
-from torchrl_coda.realism.report import RealismReport, RealismThresholds, realism_report
+from torchrl_coda.realism.report import RealismReport, RealismThresholds, realism_report, threshold_failures
 
 __all__ = [
     "RealismReference",
@@ -20,5 +20,6 @@ __all__ = [
     "physics_errors",
     "realism_report",
     "summarise_physics",
+    "threshold_failures",
     "vault_transitions",
 ]

@@ -23,6 +23,7 @@ from dataclasses import asdict, dataclass, field
 
 from tensordict import TensorDictBase
 
+from torchrl_coda.diffusion.guidance import pool_log_likelihood
 from torchrl_coda.realism.physics import physics_errors, summarise_physics
 from torchrl_coda.realism.reference import RealismReference, window_features
 from torchrl_coda.realism.statistics import (
@@ -85,18 +86,23 @@ class RealismReport:
 
     def failures(self, thresholds: RealismThresholds | None = None) -> list[str]:
         """The thresholds this report misses, one line each (empty: it passes)."""
-        t = thresholds or RealismThresholds()
-        h, bad = self.headline(), []
-        checks = [("state_error", t.state_error, "<="), ("reward_error_rel", t.reward_error, "<="),
-                  ("observation_mismatch", t.observation_mismatch, "<="), ("lag1_max_diff", t.lag1, "<="),
-                  ("novelty_ratio", t.novelty_ratio, ">=")]
-        for name, limit, op in checks:
-            if h.get(name) is None:
-                continue
-            ok = h[name] <= limit if op == "<=" else h[name] >= limit
-            if not ok:
-                bad.append(f"{name} = {h[name]:.4g}, needs {op} {limit}")
-        return bad
+        return threshold_failures(self.headline(), thresholds)
+
+
+def threshold_failures(headline: dict, thresholds: RealismThresholds | None = None) -> list[str]:
+    """The thresholds that headline numbers (one report's, or a mean over seeds) miss, one line each."""
+    t = thresholds or RealismThresholds()
+    checks = [("state_error", t.state_error, "<="), ("reward_error_rel", t.reward_error, "<="),
+              ("observation_mismatch", t.observation_mismatch, "<="), ("lag1_max_diff", t.lag1, "<="),
+              ("novelty_ratio", t.novelty_ratio, ">=")]
+    bad = []
+    for name, limit, op in checks:
+        value = headline.get(name)
+        if value is None:
+            continue
+        if not (value <= limit if op == "<=" else value >= limit):
+            bad.append(f"{name} = {value:.4g}, needs {op} {limit}")
+    return bad
 
 
 def realism_report(windows: TensorDictBase, reference: RealismReference, *, simulator=None,
@@ -151,8 +157,6 @@ def realism_report(windows: TensorDictBase, reference: RealismReference, *, simu
     if guidance is not None:
         if layout is None:
             raise ValueError("the on-policy section needs the model's layout (layout=model.layout)")
-        from torchrl_coda.diffusion.guidance import pool_log_likelihood
-
         report.on_policy = {"log_likelihood_per_entry": pool_log_likelihood(guidance, windows, layout)}
     return report
 

@@ -47,7 +47,7 @@ from torchrl_coda.modules.critics import TwinCritic, TwinCriticConfig
 from torchrl_coda.modules.gru_actor import GRUActor, GRUActorConfig
 from torchrl_coda.objectives.maddpg_bc import BCLoss, MADDPGBCConfig, MADDPGBCLoss
 from torchrl_coda.replay.transforms import CODATransform
-from torchrl_coda.train.mamujoco_diffusion import adaptive_scale, diffusion_config, fit_or_load_diffusion
+from torchrl_coda.train.mamujoco_diffusion import adaptive_scale, diffusion_config, fit_or_load_diffusion  # noqa: F401
 from torchrl_coda.utils import resolve_device
 
 __all__ = [
@@ -56,6 +56,7 @@ __all__ = [
     "MaMuJoCoTrainConfig",
     "train_mamujoco",
     "fit_or_load_diffusion",
+    "diffusion_config",
     "evaluate_actor",
     "run_dir",
 ]
@@ -99,6 +100,11 @@ class MaMuJoCoTrainConfig:
             epochs" on a GPU; here the realism ablation's choice, ``docs/realism.md``).
         diffusion_batch_size: windows per fit step (256 here; paper: 1000).
         diffusion_lr: Adam learning rate of the fit.
+        diffusion_lr_schedule: ``"cosine"`` (decays to 0 over the fit; the ablation's choice: better
+            coverage of rare behaviour) or ``"constant"`` (the paper's).
+        diffusion_p_mean: EDM's P_mean, the mean of the training ``ln sigma``. EDM's -1.2 is set for
+            data of std 0.5; the z-scored windows have std ~1, and -0.5 = -1.2 + ln 2 trains at the same
+            noise levels relative to the data.
         diffusion_width: U-Net width. The paper's "U-Net embedding 16" learns little joint structure
             on 2HalfCheetah (one-step state error 1.44 data std); 64 is the realism ablation's choice.
         diffusion_observations: ``"derived"``: generate state, actions and reward, and derive each
@@ -111,6 +117,10 @@ class MaMuJoCoTrainConfig:
         diffusion_realism_every: fit steps between validation loss + realism report (``0``: off).
         diffusion_realism_windows: unguided windows of each realism report during the fit.
         sampler_steps: Heun steps (paper: 40).
+        sampler_churn_max: S_max of the sampler's churn: stochastic steps only below this noise level
+            (EDM / the paper's samplers: 50). Lower keeps the high-noise steps, where a window's mode is
+            chosen, deterministic (better coverage of rare behaviour), and still corrects the low-noise
+            ones (physics); the realism ablation's choice, ``docs/realism.md``.
         ratio: synthetic fraction α of each batch (paper Algorithm 2's mix ratio).
         refresh_every: updates between generation rounds.
         pool_size: windows generated per round (paper: 1000).
@@ -143,9 +153,11 @@ class MaMuJoCoTrainConfig:
     threads: int = 1
     out_dir: str = "runs/mamujoco"
     diffusion_path: str = ""
-    diffusion_fit_steps: int = 4000
+    diffusion_fit_steps: int = 8000
     diffusion_batch_size: int = 256
     diffusion_lr: float = 1e-3
+    diffusion_lr_schedule: str = "cosine"
+    diffusion_p_mean: float = -0.5
     diffusion_width: int = 64
     diffusion_observations: str = "derived"
     diffusion_normalizer: str = "standard"
@@ -153,6 +165,7 @@ class MaMuJoCoTrainConfig:
     diffusion_realism_every: int = 500
     diffusion_realism_windows: int = 200
     sampler_steps: int = 40
+    sampler_churn_max: float = 5.0
     ratio: float = 0.5
     refresh_every: int = 2000
     pool_size: int = 1000
@@ -170,9 +183,13 @@ class MaMuJoCoTrainConfig:
                      "refresh_every", "pool_size", "threads", "sampler_steps", "diffusion_width", "env_max_steps"):
             if int(getattr(self, name)) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not self.sampler_churn_max > 0:
+            raise ValueError(f"sampler_churn_max must be > 0, got {self.sampler_churn_max}")
         if self.diffusion_observations not in DIFFUSION_OBSERVATIONS:
             raise ValueError(f"diffusion_observations must be one of {DIFFUSION_OBSERVATIONS}, "
                              f"got {self.diffusion_observations!r}")
+        if self.diffusion_lr_schedule not in ("cosine", "constant"):
+            raise ValueError(f"diffusion_lr_schedule must be 'cosine' or 'constant', got {self.diffusion_lr_schedule!r}")
         if self.diffusion_normalizer not in ("standard", "cdf"):
             raise ValueError(f"diffusion_normalizer must be 'standard' or 'cdf', got {self.diffusion_normalizer!r}")
         for name in ("diffusion_held_out_episodes", "diffusion_realism_every", "diffusion_realism_windows"):

@@ -27,6 +27,7 @@ import torch
 
 from torchrl_coda.data.datasets import open_vault
 from torchrl_coda.diffusion.config import DiffusionConfig
+from torchrl_coda.diffusion.loss import EDMLossConfig
 from torchrl_coda.diffusion.model import TrajectoryDiffusion
 from torchrl_coda.diffusion.sampler import HeunSamplerConfig
 from torchrl_coda.diffusion.unet1d import UNet1DConfig
@@ -45,8 +46,9 @@ REPORT_WINDOWS = 1000
 def diffusion_config(cfg) -> DiffusionConfig:
     """Horizon ``seq_len + 1`` (every synthetic step of a learner window has its successor)."""
     return DiffusionConfig(horizon=cfg.seq_len + 1, unet=UNet1DConfig(dim=cfg.diffusion_width),
-                           sampler=HeunSamplerConfig(num_steps=cfg.sampler_steps),
-                           batch_size=cfg.diffusion_batch_size, lr=cfg.diffusion_lr,
+                           sampler=HeunSamplerConfig(num_steps=cfg.sampler_steps, S_max=cfg.sampler_churn_max),
+                           loss=EDMLossConfig(P_mean=cfg.diffusion_p_mean), batch_size=cfg.diffusion_batch_size,
+                           lr=cfg.diffusion_lr, lr_schedule=cfg.diffusion_lr_schedule,
                            normalizer=cfg.diffusion_normalizer)
 
 

@@ -82,8 +82,8 @@ def train_command(cfg: MaMuJoCoTrainConfig) -> list[str]:
 
 def fit_command(cfg: MaMuJoCoTrainConfig) -> list[str]:
     """The command that fits ``cfg``'s diffusion model (shared by every run on that dataset)."""
-    names = ["vault", "dataset", "scenario", "seq_len", "out_dir", "diffusion_path", "diffusion_fit_steps",
-             "diffusion_batch_size", "diffusion_lr", "diffusion_width", "sampler_steps", "device", "threads"]
+    names = ["vault", "dataset", "scenario", "seq_len", "out_dir", "sampler_steps", "sampler_churn_max", "device",
+             "threads"] + [f.name for f in dataclasses.fields(cfg) if f.name.startswith("diffusion_")]
     return [sys.executable, str(FIT_SCRIPT), *_flags(cfg, names)]
 
 
