@@ -28,46 +28,58 @@ from torchrl_coda import DiffusionConfig, TrajectoryDiffusion
 #: the model ``mamujoco_train.py`` fitted before the ablation (width 16, 3000 x 256, all 49 channels)
 BASE = {"horizon": 21, "unet": {"dim": 16}, "batch_size": 256, "lr": 1e-3, "fit_steps": 3000, "observations": "channels"}
 
+_STD = {"unet": {"dim": 64}, "fit_steps": 4000, "observations": "derived", "normalizer": "standard"}
+
 VARIANTS: dict[str, dict] = {
     "base": {},
-    # the levers the issue measured, re-measured here
+    # width 64 and a longer fit (the issue measured 0.74 std for these settings on another machine)
     "w64": {"unet": {"dim": 64}, "fit_steps": 4000},
     # observations derived from the state by the env's map (25 channels instead of 49)
     "obs_derived_w64": {"unet": {"dim": 64}, "fit_steps": 4000, "observations": "derived"},
-    # an affine normaliser instead of the CDF + logit one
-    "obs_derived_w64_standard": {"unet": {"dim": 64}, "fit_steps": 4000, "observations": "derived",
-                                 "normalizer": "standard"},
-    # from here on, one change at a time to the best so far (derived observations, z-score, width 64)
-    "std_w64_levels3": {"unet": {"dim": 64, "dim_mults": [1, 2, 4]}, "fit_steps": 4000,
-                        "observations": "derived", "normalizer": "standard"},
-    "std_w64_8k": {"unet": {"dim": 64}, "fit_steps": 8000, "observations": "derived", "normalizer": "standard"},
-    "std_w64_cosine": {"unet": {"dim": 64}, "fit_steps": 4000, "observations": "derived", "normalizer": "standard",
-                       "lr_schedule": "cosine"},
-    "std_w96": {"unet": {"dim": 96}, "fit_steps": 4000, "observations": "derived", "normalizer": "standard"},
-    "std_w64_b512": {"unet": {"dim": 64}, "fit_steps": 4000, "observations": "derived", "normalizer": "standard",
-                     "batch_size": 512},
-    # sampling only (the 8000-step model, refitted by nobody): churn only below sigma = S_max, so that
+    # an affine normaliser instead of the CDF + logit one: on all 49 channels, then on the 25
+    "w64_standard": {"unet": {"dim": 64}, "fit_steps": 4000, "normalizer": "standard"},
+    "obs_derived_w64_standard": dict(_STD),
+    # from here on, one change at a time to obs_derived_w64_standard
+    "std_w96": {**_STD, "unet": {"dim": 96}},
+    "std_w64_levels3": {**_STD, "unet": {"dim": 64, "dim_mults": [1, 2, 4]}},
+    "std_w64_8k": {**_STD, "fit_steps": 8000},
+    # sampling only (the 8000-step model): no churn at all, or churn only below sigma = S_max, so that
     # the high-noise steps, where a window's mode is chosen, stay deterministic
     "std_w64_8k_ode": {"reuse": "std_w64_8k", "sampler": {"S_churn": 0.0}},
     "std_w64_8k_smax5": {"reuse": "std_w64_8k", "sampler": {"S_max": 5.0}},
-    # EDM's P_mean = -1.2 is for sigma_data = 0.5; the same noise levels relative to sigma_data ~ 1
-    "std_w64_pmean": {"unet": {"dim": 64}, "fit_steps": 4000, "observations": "derived", "normalizer": "standard",
-                      "loss": {"P_mean": -0.5}},
-    "std_w64_8k_cosine": {"unet": {"dim": 64}, "fit_steps": 8000, "observations": "derived", "normalizer": "standard",
-                          "lr_schedule": "cosine"},
-    "std_w64_8k_cosine_smax5": {"reuse": "std_w64_8k_cosine", "sampler": {"S_max": 5.0}},
-    "std_w64_16k_cosine": {"unet": {"dim": 64}, "fit_steps": 16000, "observations": "derived",
-                           "normalizer": "standard", "lr_schedule": "cosine"},
-    "std_w64_16k_cosine_smax5": {"reuse": "std_w64_16k_cosine", "sampler": {"S_max": 5.0}},
+    "std_w64_cosine": {**_STD, "lr_schedule": "cosine"},
     "std_w64_cosine_smax5": {"reuse": "std_w64_cosine", "sampler": {"S_max": 5.0}},
+    # EDM's P_mean = -1.2 is for sigma_data = 0.5; the same noise levels relative to sigma_data ~ 1
+    "std_w64_pmean": {**_STD, "loss": {"P_mean": -0.5}},
+    "std_w64_pmean_smax5": {"reuse": "std_w64_pmean", "sampler": {"S_max": 5.0}},
+    "std_w64_8k_cosine": {**_STD, "fit_steps": 8000, "lr_schedule": "cosine"},
+    "std_w64_8k_cosine_smax5": {"reuse": "std_w64_8k_cosine", "sampler": {"S_max": 5.0}},
     # the shipped default: the model mamujoco_fit_diffusion.py fits with no flags (read from its path)
-    "default": {"model": "runs/mamujoco/diffusion/{dataset}.pt", "unet": {"dim": 64}, "fit_steps": 8000,
-                "observations": "derived", "normalizer": "standard", "lr_schedule": "cosine",
+    "default": {**_STD, "model": "runs/mamujoco/diffusion/{dataset}.pt", "fit_steps": 8000, "lr_schedule": "cosine",
                 "loss": {"P_mean": -0.5}, "sampler": {"S_max": 5.0}},
-    # the full-channel path (49 channels) with the z-score normaliser: what deriving observations adds
-    "w64_standard": {"unet": {"dim": 64}, "fit_steps": 4000, "normalizer": "standard"},
 }
 
+
+#: what each variant changes, for the table (against the row it names)
+CHANGES = {
+    "base": "the generator before: width 16, CDF normaliser, 49 channels, 3000 steps",
+    "w64": "base + width 64, 4000 steps",
+    "obs_derived_w64": "w64 + observations derived (25 channels)",
+    "w64_standard": "w64 + z-score normaliser (49 channels)",
+    "obs_derived_w64_standard": "obs_derived_w64 + z-score normaliser",
+    "std_w96": "obs_derived_w64_standard + width 96",
+    "std_w64_levels3": "obs_derived_w64_standard + a third level (1, 2, 4)",
+    "std_w64_8k": "obs_derived_w64_standard + 8000 steps",
+    "std_w64_8k_ode": "std_w64_8k sampled without churn",
+    "std_w64_8k_smax5": "std_w64_8k sampled with churn below sigma 5 only",
+    "std_w64_cosine": "obs_derived_w64_standard + cosine lr decay",
+    "std_w64_cosine_smax5": "std_w64_cosine, churn below sigma 5",
+    "std_w64_pmean": "obs_derived_w64_standard + P_mean -0.5",
+    "std_w64_pmean_smax5": "std_w64_pmean, churn below sigma 5",
+    "std_w64_8k_cosine": "std_w64_8k + cosine lr decay",
+    "std_w64_8k_cosine_smax5": "std_w64_8k_cosine, churn below sigma 5",
+    "default": "std_w64_8k_cosine_smax5 + P_mean -0.5 (the shipped default, fitted by mamujoco_fit_diffusion.py)",
+}
 
 SEEDS = (0, 1, 2)  # each variant's report: 1000 windows from each seed; the table shows the mean
 
@@ -150,6 +162,7 @@ def main(argv=None) -> None:
             reference = RealismReference.from_transitions(train, held_out, horizon=BASE["horizon"],
                                                           observation_index=mamujoco_observation_index())
             simulator = MuJoCoSimulator("HalfCheetah", "2x3")
+            results["scale"] = naive_predictors(reference)
         model = TrajectoryDiffusion.load(path)
         model.config = dataclasses.replace(model.config, sampler=config.sampler)  # a variant may sample differently
         fit_seconds = json.loads(timing.read_text())["fit_seconds"]
@@ -172,6 +185,16 @@ def main(argv=None) -> None:
         write_table(results, Path(args.docs))
 
 
+def naive_predictors(reference) -> dict:
+    """The one-step state error (data std) of two guesses, for scale: "the state stays where it is"
+    (``s_{t+1} = s_t``) and "an unrelated state" (``s_{t+1}`` of another held-out window)."""
+    w = reference.held_out_windows
+    state, nxt, std = w["state"].double(), w["next", "state"].double(), reference.state_std.double()
+    shuffled = nxt[torch.roll(torch.arange(nxt.shape[0]), nxt.shape[0] // 2)]
+    rms = lambda e: float((e / std).pow(2).mean().sqrt())  # noqa: E731
+    return {"state_stays": rms(nxt - state), "unrelated_state": rms(nxt - shuffled)}
+
+
 COLUMNS = [("state_error", "state error (std)", "{:.3f}"), ("reward_error_rel", "reward error / reward std", "{:.3f}"),
            ("observation_mismatch", "obs mismatch (std)", "{:.3f}"), ("lag1_max_diff", "max lag-1 diff", "{:.3f}"),
            ("novelty_ratio", "novelty ratio", "{:.2f}"), ("w1_mean", "mean W1 (std)", "{:.3f}")]
@@ -186,9 +209,13 @@ def table_markdown(results: dict) -> str:
         v = results["variants"][name]
         cfg, head_numbers = v["config"], v["headline_mean"]
         cells = [fmt.format(head_numbers[k]) if head_numbers.get(k) is not None else "–" for k, _, fmt in COLUMNS]
-        change = ", ".join(f"{k}={json.dumps(x)}" for k, x in v["overrides"].items()) or "(the previous default)"
+        change = CHANGES.get(name, "")
         lines.append(f"| `{name}` | {change} | {v['fit_steps']} x {cfg['batch_size']} | {cfg['unet']['dim']} "
                      f"| {v['fit_seconds']:.0f} | " + " | ".join(cells) + " |")
+    scale = results.get("scale")
+    if scale:
+        lines += ["", f"For scale, on the held-out windows: \"the state stays where it is\" is {scale['state_stays']:.2f} std "
+                  f"away from the next state, an unrelated state {scale['unrelated_state']:.2f}."]
     return "\n".join(lines)
 
 

@@ -113,12 +113,43 @@ def main(argv=None) -> dict:
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "realism.json").write_text(json.dumps(result, indent=1))
+    (out / "table.md").write_text(markdown_tables(result))
     plot_report(result, out / "realism.png")
     print(json.dumps({"real": real.headline(), "synthetic_mean": mean, "failures": result["failures"]}))
     if cfg.check and result["failures"]:
         print("realism check failed: " + "; ".join(result["failures"]), file=sys.stderr)
         raise SystemExit(1)
     return result
+
+
+HEADLINE = [("state_error", "state error (std)"), ("reward_error_rel", "reward error / reward std"),
+            ("observation_mismatch", "obs mismatch (std)"), ("lag1_max_diff", "max lag-1 diff"),
+            ("novelty_ratio", "novelty ratio"), ("w1_mean", "mean W1 (std)")]
+
+
+def markdown_tables(result: dict) -> str:
+    """The headline numbers: real floor, each seed and their mean; then the guided pools."""
+    def row(name, h):
+        return f"| {name} | " + " | ".join("–" if h.get(k) is None else f"{h[k]:.3f}" for k, _ in HEADLINE) + " |"
+
+    from torchrl_coda.realism import RealismReport
+
+    cfg = result["config"]
+    lines = [f"Unguided windows ({cfg['windows']} per seed) of `{cfg['model']}` on {cfg['dataset']}; "
+             f"thresholds {result['thresholds']}; failures of the mean: {result['failures'] or 'none'}.", "",
+             "| windows | " + " | ".join(label for _, label in HEADLINE) + " |", "|---|" + "---:|" * len(HEADLINE)]
+    lines.append(row("real (held-out episodes)", RealismReport(**result["real"]).headline()))
+    for seed, h in zip(cfg["seeds"], result["synthetic_headlines"]):
+        lines.append(row(f"synthetic, seed {seed}", h))
+    lines.append(row("**synthetic, mean**", result["synthetic_mean"]))
+    for uid, pools in result["guided"].items():
+        lines += ["", f"Pools of {cfg['guided_windows']} windows guided by the {uid} behaviour actors:", "",
+                  "| λ | log-likelihood per action entry | " + " | ".join(label for _, label in HEADLINE[:2]) + " |",
+                  "|---:|---:|---:|---:|"]
+        for scale, rep in pools.items():
+            h = RealismReport(**rep).headline()
+            lines.append(f"| {scale} | {h['log_likelihood']:.3f} | {h['state_error']:.3f} | {h['reward_error_rel']:.3f} |")
+    return "\n".join(lines) + "\n"
 
 
 def plot_report(result: dict, path: Path) -> None:

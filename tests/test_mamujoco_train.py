@@ -58,6 +58,8 @@ def test_each_method_smoke_run(tiny_vault, tmp_path, method, learner):
         # a pool at step 0 and one regenerated at step 3; mixed batches give Q on real and synthetic rows
         assert [r["step"] for r in s["refreshes"]] == [0, 3]
         assert all(math.isfinite(r["pool_logp"]) for r in s["refreshes"])
+        # each new pool's realism report (physics re-simulated in MuJoCo)
+        assert all(r["pool_realism"]["state_error"] > 0 for r in s["refreshes"])
         assert "q_data_synthetic" in s["history"][-1] and "q_data_real" in s["history"][-1]
         assert s["diffusion"]["fit_steps"] == 5
         scales = [r.get("guidance_scale") for r in s["refreshes"]]

@@ -178,6 +178,7 @@ def test_realism_example_writes_json_and_png_and_checks(tmp_path):
     assert result["real"]["physics"]["state_error_rms"] < 1e-4
     assert result["synthetic"]["physics"]["state_error_rms"] > 0.25 and result["failures"]
     assert result["synthetic"]["windows"] == 16 and (tmp_path / "out" / "realism.png").stat().st_size > 10_000
+    assert len(result["synthetic_headlines"]) == 3 and "**synthetic, mean**" in (tmp_path / "out" / "table.md").read_text()
     bad = subprocess.run(script + ["--model", str(tmp_path / "absent.pt")], cwd=repo, env=envvars,
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "no such file" in bad.stderr and "Traceback" not in bad.stderr

@@ -22,11 +22,13 @@ from torchrl_coda.envs.mamujoco import (  # noqa: E402
     MaMuJoCoConfig,
     make_mamujoco_env,
 )
+from torchrl_coda.envs.mamujoco_physics import MuJoCoSimulator, mamujoco_observation_index  # noqa: E402
 
 __all__ = [
     "ConsistentInfoWrapper",
     "EpisodeSeedWrapper",
     "MaMuJoCoConfig",
+    "MuJoCoSimulator",
     "PolynomialGame",
     "PolynomialGameConfig",
     "PolynomialGameEnv",
@@ -37,6 +39,7 @@ __all__ = [
     "joint_gradient",
     "make_game",
     "make_mamujoco_env",
+    "mamujoco_observation_index",
     "make_polynomial_env",
     "multiplication_reward",
     "twin_peaks_reward",

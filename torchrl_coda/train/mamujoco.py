@@ -47,7 +47,13 @@ from torchrl_coda.modules.critics import TwinCritic, TwinCriticConfig
 from torchrl_coda.modules.gru_actor import GRUActor, GRUActorConfig
 from torchrl_coda.objectives.maddpg_bc import BCLoss, MADDPGBCConfig, MADDPGBCLoss
 from torchrl_coda.replay.transforms import CODATransform
-from torchrl_coda.train.mamujoco_diffusion import adaptive_scale, diffusion_config, fit_or_load_diffusion  # noqa: F401
+from torchrl_coda.realism import realism_report
+from torchrl_coda.train.mamujoco_diffusion import (  # noqa: F401 (diffusion_config: re-exported)
+    adaptive_scale,
+    diffusion_config,
+    fit_or_load_diffusion,
+    realism_judge,
+)
 from torchrl_coda.utils import resolve_device
 
 __all__ = [
@@ -295,6 +301,7 @@ class _Run:
             self.loss, self.opt_critic, self.updater = BCLoss(self.actor), None, None
         self.opt_actor = torch.optim.Adam(list(self.loss.actor_network_params.values(True, True)), lr=cfg.actor_lr)
         self.transform = None
+        self.judge = None
         self.diffusion_info = None
         self.guidance = None
         if cfg.method != "none":
@@ -311,6 +318,7 @@ class _Run:
             # the on-policy log-likelihood of the pool is scored with the guidance's own log-density
             self.guidance = PolicyGuidance(self.actor, 1.0)
             self.model = model
+            self.judge = realism_judge(cfg, self.data)
         self.step = 0
         self.history: list[dict] = []
         self.evals: list[dict] = []
@@ -389,6 +397,11 @@ class _Run:
         if old_pool is not None:
             entry["stale_pool_logp"] = self._pool_log_likelihood(old_pool)
         entry["real_logp"] = self._real_log_likelihood()
+        if self.judge is not None:  # the new pool's realism: physics, reward, observation map, temporal, novelty
+            t0 = time.perf_counter()
+            reference, simulator = self.judge
+            entry["pool_realism"] = realism_report(self.transform._windows, reference, simulator=simulator).headline()
+            self.seconds["pool_realism"] = self.seconds.get("pool_realism", 0.0) + time.perf_counter() - t0
         self.refreshes.append(entry)
 
     @torch.no_grad()

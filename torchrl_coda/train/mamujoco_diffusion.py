@@ -176,11 +176,7 @@ def fit_or_load_diffusion(cfg, data=None, progress: bool = True) -> tuple[Trajec
         model.prepare_data(fit)  # index the data (the normaliser stays as fitted)
         return model, {**info, "fitted_now": False}
     index = _observation_index(cfg)
-    simulator = _simulator(cfg)
-    reference = None
-    if held_out is not None:
-        reference = RealismReference.from_transitions(fit, held_out, cfg.seq_len + 1,
-                                                      observation_index=mamujoco_observation_index(*SCENARIOS[cfg.scenario]))
+    reference, simulator = _judge(cfg, fit, held_out) or (None, None)
     t0 = time.perf_counter()
     gen = torch.Generator().manual_seed(FIT_SEED)
     history = json.loads(history_path.read_text()) if history_path.exists() and path.exists() else []
@@ -219,6 +215,20 @@ def fit_or_load_diffusion(cfg, data=None, progress: bool = True) -> tuple[Trajec
     model = sampling_in(TrajectoryDiffusion.load(path, device=device), cfg)
     model.prepare_data(fit)
     return model, {**info, "fitted_now": True}
+
+
+def realism_judge(cfg, data=None) -> tuple[RealismReference, MuJoCoSimulator | None] | None:
+    """``(reference, simulator)`` that judge a run's pools (the fit's split of the vault), or ``None``
+    without held-out episodes."""
+    return _judge(cfg, *fit_data(cfg, data))
+
+
+def _judge(cfg, fit, held_out):
+    if held_out is None:
+        return None
+    reference = RealismReference.from_transitions(fit, held_out, cfg.seq_len + 1,
+                                                  observation_index=mamujoco_observation_index(*SCENARIOS[cfg.scenario]))
+    return reference, _simulator(cfg)
 
 
 def adaptive_scale(cfg, model: TrajectoryDiffusion) -> AdaptiveScale:
@@ -281,5 +291,5 @@ def plot_fit(history: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-__all__ = ["FitMonitor", "adaptive_scale", "check_fit_spec", "diffusion_config", "final_realism", "fit_data", "fit_or_load_diffusion",
+__all__ = ["FitMonitor", "adaptive_scale", "realism_judge", "check_fit_spec", "diffusion_config", "final_realism", "fit_data", "fit_or_load_diffusion",
            "fit_spec", "plot_fit", "sampling_in"]
