@@ -238,22 +238,22 @@ def write_table(results: dict, docs: Path) -> None:
 
 
 def plot_ablation(results: dict, path: Path) -> None:
-    """One-step state error and reward error against fit seconds, one point per variant."""
+    """One-step state error and the lag-1 gap against fit seconds, one point per variant."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, axes = plt.subplots(1, 2, figsize=(12, 4.2))
-    for ax, key, label in ((axes[0], "state_error", "one-step state error (data std)"),
-                           (axes[1], "reward_error_rel", "reward error / per-step reward std")):
+    for ax, key, label, limit in ((axes[0], "state_error", "one-step state error (data std)", 0.25),
+                                  (axes[1], "lag1_max_diff", "max |lag-1 autocorrelation - data's|", 0.1)):
         for name, v in results["variants"].items():
             value = v["headline_mean"].get(key)
             if value is None:
                 continue
             ax.plot(v["fit_seconds"], value, "o")
             ax.annotate(name, (v["fit_seconds"], value), fontsize=7, xytext=(3, 3), textcoords="offset points")
-        ax.axhline(0.25, color="grey", ls=":", lw=1, label="threshold 0.25")
+        ax.axhline(limit, color="grey", ls=":", lw=1, label=f"threshold {limit}")
         ax.set(xlabel="fit seconds (1 thread)", ylabel=label, yscale="log", title=label)
         ax.legend(fontsize=8)
     fig.tight_layout()

@@ -112,7 +112,7 @@ class MaMuJoCoTrainConfig:
             data of std 0.5; the z-scored windows have std ~1, and -0.5 = -1.2 + ln 2 trains at the same
             noise levels relative to the data.
         diffusion_width: U-Net width. The paper's "U-Net embedding 16" learns little joint structure
-            on 2HalfCheetah (one-step state error 1.44 data std); 64 is the realism ablation's choice.
+            on 2HalfCheetah (one-step state error 1.47 data std); 64 is the realism ablation's choice.
         diffusion_observations: ``"derived"``: generate state, actions and reward, and derive each
             agent's observation from the state by MaMuJoCo's observation map (consistent by
             construction); ``"channels"``: generate observations as channels of their own (the paper's).
