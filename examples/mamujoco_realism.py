@@ -1,4 +1,4 @@
-"""How real are a model's MaMuJoCo windows? The realism report, judged by the simulator.
+"""How real are a model's 2HalfCheetah windows? The realism report, judged by the simulator.
 
     python examples/mamujoco_realism.py --model runs/mamujoco/diffusion/Replay.pt --out outputs/realism --check
 

@@ -252,8 +252,9 @@ def test_fit_watches_its_realism_and_a_model_of_another_spec_is_refused(tiny_vau
     s = train_mamujoco(MaMuJoCoTrainConfig(**{**cfg.__dict__, "eval_episodes": 0}), progress=False)
     assert s["diffusion"]["spec"] == info["spec"] and s["diffusion"]["realism"] == info["realism"]
     # sampling-only settings share the model; a fit setting that differs is refused, naming it
-    again, info2 = fit_or_load_diffusion(tiny(tiny_vault, tmp_path, method="diffusion", sampler_steps=4), progress=False)
-    assert not info2["fitted_now"]
+    again, info2 = fit_or_load_diffusion(tiny(tiny_vault, tmp_path, method="diffusion", sampler_steps=4,
+                                              sampler_churn_max=2.0), progress=False)
+    assert not info2["fitted_now"] and again.config.sampler.num_steps == 4 and again.config.sampler.S_max == 2.0
     with pytest.raises(ValueError, match=r"diffusion\.unet\.dim \(saved 8, asked 16\)"):
         fit_or_load_diffusion(tiny(tiny_vault, tmp_path, method="diffusion", diffusion_width=16), progress=False)
     with pytest.raises(ValueError, match=r"observations \(saved 'derived', asked 'channels'\)"):

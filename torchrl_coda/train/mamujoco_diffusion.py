@@ -247,9 +247,10 @@ def adaptive_scale(cfg, model: TrajectoryDiffusion) -> AdaptiveScale:
 
 
 def sampling_in(model: TrajectoryDiffusion, cfg) -> TrajectoryDiffusion:
-    """The loaded model with this run's sampling precision (a run choice, not part of the weights)."""
+    """The loaded model with this run's sampler (``sampler_steps``, ``sampler_churn_max``) and sampling
+    precision: run choices, not part of the fitted weights (:data:`SAMPLING_ONLY`)."""
     autocast = None if cfg.sampling_precision == "float32" else cfg.sampling_precision
-    model.config = dataclasses.replace(model.config, autocast=autocast)
+    model.config = dataclasses.replace(model.config, autocast=autocast, sampler=diffusion_config(cfg).sampler)
     return model
 
 
