@@ -78,6 +78,8 @@ def test_real_windows_are_the_floor(reference, simulator):
     assert math.isclose(rep.novelty["ratio"], 1.0)
     assert rep.physics["transitions"] == reference.held_out_windows.shape[0] * H  # real windows: every successor known
     assert len(rep.physics["state_error_per_dim"]) == 17 and len(rep.temporal["lag1"]) == 17
+    # the root height varies slowly and its window means spread: within windows its lag-1 is lower
+    assert rep.temporal["lag1_within"][0] < rep.temporal["lag1"][0]
 
 
 @pytest.mark.parametrize("breakage", ["time_reversed", "agents_swapped", "actions_shuffled"])

@@ -32,6 +32,17 @@ def _interp(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor, right: bool) ->
     return f0 + w * (f1 - f0)
 
 
+def _check_fit_data(data: torch.Tensor, num_channels: int, name: str) -> None:
+    """The checks of a normaliser's ``fit``: flat ``[T, C]``, not empty, finite (``ValueError`` naming what is wrong)."""
+    if data.ndim != 2 or data.shape[1] != num_channels:
+        raise ValueError(f"{name}.fit expects [T, {num_channels}] data, got {list(data.shape)}")
+    if data.shape[0] == 0:
+        raise ValueError(f"{name}.fit got an empty dataset (T = 0)")
+    if not torch.isfinite(data).all():
+        bad = (~torch.isfinite(data)).any(0).nonzero().flatten().tolist()
+        raise ValueError(f"{name}.fit: non-finite values in channels {bad}")
+
+
 class CDFNormalizer(nn.Module):
     """Per-channel empirical CDF + logit normaliser for ``[..., C, H]`` or ``[..., C]`` tensors.
 
@@ -66,16 +77,8 @@ class CDFNormalizer(nn.Module):
         Raises:
             ValueError: on an empty input, a wrong channel count or non-finite values.
         """
-        if data.ndim != 2 or data.shape[1] != self.num_channels:
-            raise ValueError(
-                f"CDFNormalizer.fit expects [T, {self.num_channels}] data, got {list(data.shape)}"
-            )
+        _check_fit_data(data, self.num_channels, "CDFNormalizer")
         t = data.shape[0]
-        if t == 0:
-            raise ValueError("CDFNormalizer.fit got an empty dataset (T = 0)")
-        if not torch.isfinite(data).all():
-            bad = (~torch.isfinite(data)).any(0).nonzero().flatten().tolist()
-            raise ValueError(f"CDFNormalizer.fit: non-finite values in channels {bad}")
         k = self.num_knots
         # knot levels: K evenly spaced plotting positions from 1/(2T) to 1 - 1/(2T); the knots are
         # the data's quantiles there (linear interpolation between order statistics)
@@ -182,15 +185,7 @@ class StandardNormalizer(nn.Module):
     @torch.no_grad()
     def fit(self, data: torch.Tensor) -> "StandardNormalizer":
         """Fit on flat data ``[T, C]`` (same errors as :meth:`CDFNormalizer.fit`)."""
-        if data.ndim != 2 or data.shape[1] != self.num_channels:
-            raise ValueError(
-                f"StandardNormalizer.fit expects [T, {self.num_channels}] data, got {list(data.shape)}"
-            )
-        if data.shape[0] == 0:
-            raise ValueError("StandardNormalizer.fit got an empty dataset (T = 0)")
-        if not torch.isfinite(data).all():
-            bad = (~torch.isfinite(data)).any(0).nonzero().flatten().tolist()
-            raise ValueError(f"StandardNormalizer.fit: non-finite values in channels {bad}")
+        _check_fit_data(data, self.num_channels, "StandardNormalizer")
         d = data.to(torch.float64)
         self.mean.copy_(d.mean(0))
         self.std.copy_(d.std(0, correction=0).clamp_min(self.min_std))
@@ -220,7 +215,8 @@ class StandardNormalizer(nn.Module):
         return mean + std * z
 
 
-NORMALIZERS = {"cdf": CDFNormalizer, "standard": StandardNormalizer}
+#: the normalisers a ``DiffusionConfig`` can name
+NORMALIZERS = ("cdf", "standard")
 
 
 def make_normalizer(kind: str, num_channels: int, num_knots: int = 1024) -> nn.Module:
@@ -229,4 +225,4 @@ def make_normalizer(kind: str, num_channels: int, num_knots: int = 1024) -> nn.M
         return CDFNormalizer(num_channels, num_knots)
     if kind == "standard":
         return StandardNormalizer(num_channels)
-    raise ValueError(f"unknown normalizer {kind!r}; choose one of {sorted(NORMALIZERS)}")
+    raise ValueError(f"unknown normalizer {kind!r}; choose one of {list(NORMALIZERS)}")

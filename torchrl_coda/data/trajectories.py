@@ -262,16 +262,14 @@ class TrajectoryLayout:
 
     def derive_observations(self, state: torch.Tensor) -> torch.Tensor:
         """``[B, S, H]`` states -> ``[B, N * O, H]`` observations under ``observation_index``."""
-        idx = torch.tensor(self.observation_index, device=state.device).reshape(-1)
-        padded = torch.cat([state, state.new_zeros(state.shape[0], 1, *state.shape[2:])], dim=1)
-        return padded[:, torch.where(idx < 0, self.state_dim, idx)]
+        return map_observations(state.movedim(1, -1), self.observation_index).movedim(-1, 1)
 
     def check_observation_map(self, td: TensorDictBase, atol: float = 1e-5) -> None:
         """Raise ``ValueError`` naming the field if ``td``'s observations are not the map of its state."""
         k = self.keys
-        state = td.get(k.state).to(torch.float32).reshape(-1, self.state_dim, 1)
+        state = td.get(k.state).to(torch.float32).reshape(-1, self.state_dim)
         obs = td.get(k.observation).to(torch.float32).reshape(-1, self.n_agents * self.obs_dim)
-        err = (self.derive_observations(state)[..., 0] - obs).abs()
+        err = (map_observations(state, self.observation_index) - obs).abs()
         if err.numel() and float(err.max()) > atol:
             row, entry = divmod(int(err.argmax()), self.n_agents * self.obs_dim)
             agent, j = divmod(entry, self.obs_dim)
@@ -316,6 +314,14 @@ class TrajectoryLayout:
             raise KeyError(
                 "transitions need ('next', 'terminated') or ('next', 'done'); add the episode-end flags"
             )
+
+
+def map_observations(state: torch.Tensor, index: list) -> torch.Tensor:
+    """Observations ``[..., N * O]`` of states ``[..., S]`` under an observation map ``index [N][O]``
+    (agent i's entry j is ``state[..., index[i][j]]``; ``-1`` is a zero pad)."""
+    idx = torch.tensor(index, device=state.device).reshape(-1)
+    padded = torch.cat([state, state.new_zeros(*state.shape[:-1], 1)], dim=-1)
+    return padded[..., torch.where(idx < 0, state.shape[-1], idx)]
 
 
 def _check_observation_index(index, n_agents: int, obs_dim: int, state_dim: int) -> list:

@@ -5,10 +5,15 @@ from __future__ import annotations
 import dataclasses
 from dataclasses import dataclass, field
 
+from torchrl_coda.data.normalization import NORMALIZERS
 from torchrl_coda.diffusion.loss import EDMLossConfig
 from torchrl_coda.diffusion.precision import check_autocast
 from torchrl_coda.diffusion.sampler import HeunSamplerConfig
 from torchrl_coda.diffusion.unet1d import UNet1DConfig
+
+
+#: learning-rate schedules of a fit (``TrajectoryDiffusion.learning_rate``)
+LR_SCHEDULES = ("constant", "cosine")
 
 
 @dataclass
@@ -71,9 +76,9 @@ class DiffusionConfig:
         if self.sigma_data is not None and not self.sigma_data > 0:
             raise ValueError(f"DiffusionConfig.sigma_data must be > 0 or None, got {self.sigma_data}")
         check_autocast(self.autocast)
-        if self.lr_schedule not in ("constant", "cosine"):
+        if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"DiffusionConfig.lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
-        if self.normalizer not in ("cdf", "standard"):
+        if self.normalizer not in NORMALIZERS:
             raise ValueError(f"DiffusionConfig.normalizer must be 'cdf' or 'standard', got {self.normalizer!r}")
         for name in ("lr", "batch_size", "sample_batch_size", "trace_min_batch"):
             if not getattr(self, name) > 0:

@@ -94,7 +94,8 @@ class MuJoCoSimulator:
         model = self.env.model
         self.nq, self.nv, self.skip = model.nq, model.nv, SIMULATOR_LAYOUTS[scenario]
         self.state_dim = int(np.prod(self.env.observation_space.shape))
-        self.action_dim = max(int(np.prod(self._penv.action_space(a).shape)) for a in self.agents)
+        self.action_sizes = [int(np.prod(self._penv.action_space(a).shape)) for a in self.agents]
+        self.action_dim = max(self.action_sizes)
 
     @classmethod
     def from_env(cls, env) -> "MuJoCoSimulator":
@@ -134,7 +135,7 @@ class MuJoCoSimulator:
         out, rew = np.empty((n, self.state_dim)), np.empty(n)
         zeros = np.zeros(self.skip)
         for i in range(n):
-            local = {a: action[i, j, : self._penv.action_space(a).shape[0]] for j, a in enumerate(self.agents)}
+            local = {a: action[i, j, :size] for j, (a, size) in enumerate(zip(self.agents, self.action_sizes))}
             joint = self._penv.map_local_actions_to_global_action(local)
             qpos = np.concatenate([zeros, state[i, :npos]])
             qvel = state[i, npos : npos + self.nv]

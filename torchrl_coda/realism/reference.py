@@ -17,6 +17,7 @@ from torchrl_coda.data.keys import TransitionKeys
 from torchrl_coda.data.trajectories import episode_ends, window_starts
 from torchrl_coda.realism.statistics import (
     lag1_autocorrelation,
+    lag1_within_windows,
     nearest_neighbour_distance,
     observation_mismatch,
     step_std,
@@ -62,6 +63,7 @@ class RealismReference:
     feature_std: torch.Tensor
     feature_names: list
     data_lag1: torch.Tensor
+    data_lag1_within: torch.Tensor
     data_step_std: torch.Tensor
     data_marginals: torch.Tensor
     bank: torch.Tensor
@@ -116,7 +118,8 @@ class RealismReference:
         return cls(
             horizon=horizon, keys=keys, state_std=state_std, reward_std=float(reward.std()),
             feature_mean=mean, feature_std=std, feature_names=names,
-            data_lag1=lag1_autocorrelation(stats), data_step_std=step_std(stats),
+            data_lag1=lag1_autocorrelation(stats), data_lag1_within=lag1_within_windows(stats),
+            data_step_std=step_std(stats),
             data_marginals=stats.reshape(-1, stats.shape[-1]),
             bank=bank.flatten(1).float(),
             held_out_nn=nearest_neighbour_distance(held_feats.flatten(1), bank.flatten(1)),

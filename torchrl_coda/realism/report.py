@@ -6,7 +6,8 @@ Sections (each a dict in :meth:`RealismReport.summary`):
   dim in data std, reward error RMS in reward units and relative to the per-step reward std
   (:mod:`torchrl_coda.realism.physics`);
 * ``consistency`` (with an observation map): each agent's observation against its state entries;
-* ``temporal``: lag-1 autocorrelation per state channel against the data's, step-size ratios;
+* ``temporal``: lag-1 autocorrelation per state channel against the data's (pooled over windows,
+  the thresholded one; and within windows, each window's mean removed), step-size ratios;
 * ``marginal``: 1-D Wasserstein distance per channel (state, actions, reward), std units;
 * ``novelty``: median nearest-neighbour distance to the training windows, against the held-out
   real windows' (``ratio`` ~1 for new real-looking windows, ~0 for copies of the data);
@@ -28,6 +29,7 @@ from torchrl_coda.realism.physics import physics_errors, summarise_physics
 from torchrl_coda.realism.reference import RealismReference, window_features
 from torchrl_coda.realism.statistics import (
     lag1_autocorrelation,
+    lag1_within_windows,
     nearest_neighbour_distance,
     observation_mismatch,
     step_std,
@@ -145,6 +147,8 @@ def realism_report(windows: TensorDictBase, reference: RealismReference, *, simu
     report.temporal = {
         "lag1": lag1[:s].tolist(), "data_lag1": reference.data_lag1[:s].tolist(),
         "lag1_max_abs_diff": float(diff.abs().max()), "lag1_worst_channel": reference.feature_names[int(diff.abs().argmax())],
+        "lag1_within": lag1_within_windows(feats)[:s].tolist(),
+        "data_lag1_within": reference.data_lag1_within[:s].tolist(),
         "step_std_ratio": (step_std(feats) / reference.data_step_std.clamp_min(1e-9))[:s].tolist(),
     }
     w1 = wasserstein_1d(feats.reshape(-1, feats.shape[-1]), reference.data_marginals)

@@ -6,8 +6,8 @@ of their TensorDicts by :mod:`torchrl_coda.realism.report`.
 
 * consistency: ``o_t^i - state_t[index_i]`` (MaMuJoCo's observation map, see
   :func:`~torchrl_coda.envs.mamujoco_physics.mamujoco_observation_index`), RMS;
-* lag-1 autocorrelation per channel, pooled over windows: ``corr(x_t, x_{t+1})``; step sizes:
-  the std of ``x_{t+1} - x_t``;
+* lag-1 autocorrelation per channel, pooled over windows: ``corr(x_t, x_{t+1})``, and within
+  windows (each window's mean removed); step sizes: the std of ``x_{t+1} - x_t``;
 * 1-D Wasserstein distance per channel: ``W1 = int |F^-1(u) - G^-1(u)| du`` on a grid of quantiles;
 * novelty: each window's Euclidean distance (flattened over time and channels, std units) to
   its nearest training window; a model that copies its data scores ~0, held-out real windows
@@ -17,6 +17,8 @@ of their TensorDicts by :mod:`torchrl_coda.realism.report`.
 from __future__ import annotations
 
 import torch
+
+from torchrl_coda.data.trajectories import map_observations
 
 
 def observation_mismatch(obs: torch.Tensor, state: torch.Tensor, index: list, state_std: torch.Tensor) -> torch.Tensor:
@@ -28,12 +30,10 @@ def observation_mismatch(obs: torch.Tensor, state: torch.Tensor, index: list, st
         index: the observation map ``[N][O]`` (``-1``: a zero pad).
         state_std: ``[S]`` per-dimension std of the data's state.
     """
-    idx = torch.tensor(index, device=state.device).reshape(-1)
-    pad = idx < 0
-    safe = torch.where(pad, 0, idx)
-    mapped = torch.where(pad, torch.zeros((), dtype=state.dtype, device=state.device), state[..., safe])
-    scale = torch.where(pad, torch.ones((), dtype=state_std.dtype), state_std.cpu()[safe.cpu()]).to(state.device)
-    return (obs.reshape(*obs.shape[:-2], -1).to(state.dtype) - mapped) / scale.to(state.dtype)
+    # a pad entry (-1) maps to 0 and is scaled by 1: the std vector padded with a one
+    scale = map_observations(state_std.to(state.device, state.dtype), index).masked_fill(
+        torch.tensor(index, device=state.device).reshape(-1) < 0, 1.0)
+    return (obs.reshape(*obs.shape[:-2], -1).to(state.dtype) - map_observations(state, index)) / scale
 
 
 def lag1_autocorrelation(x: torch.Tensor) -> torch.Tensor:
@@ -42,6 +42,13 @@ def lag1_autocorrelation(x: torch.Tensor) -> torch.Tensor:
     a, b = a - a.mean(0), b - b.mean(0)
     den = (a.pow(2).mean(0) * b.pow(2).mean(0)).sqrt().clamp_min(1e-12)
     return (a * b).mean(0) / den
+
+
+def lag1_within_windows(x: torch.Tensor) -> torch.Tensor:
+    """``[D]`` lag-1 autocorrelation of windows ``[n, H, D]`` after removing each window's own mean:
+    the step-to-step structure alone (the pooled :func:`lag1_autocorrelation` also reads the spread
+    of the window means)."""
+    return lag1_autocorrelation(x - x.mean(1, keepdim=True))
 
 
 def step_std(x: torch.Tensor) -> torch.Tensor:

@@ -40,7 +40,9 @@ from tqdm.auto import tqdm
 from torchrl_coda.checkpoint import atomic_save, install_deferring_handlers, load_checkpoint
 from torchrl_coda.data.datasets import DEFAULT_VAULT, VaultDataset, open_vault
 from torchrl_coda.data.keys import SYNTHETIC
+from torchrl_coda.data.normalization import NORMALIZERS
 from torchrl_coda.data.vault import check_vault_specs
+from torchrl_coda.diffusion.config import LR_SCHEDULES
 from torchrl_coda.diffusion.guidance import PolicyGuidance, pool_log_likelihood
 from torchrl_coda.envs.mamujoco import SCENARIOS, make_mamujoco_env
 from torchrl_coda.modules.critics import TwinCritic, TwinCriticConfig
@@ -194,10 +196,10 @@ class MaMuJoCoTrainConfig:
         if self.diffusion_observations not in DIFFUSION_OBSERVATIONS:
             raise ValueError(f"diffusion_observations must be one of {DIFFUSION_OBSERVATIONS}, "
                              f"got {self.diffusion_observations!r}")
-        if self.diffusion_lr_schedule not in ("cosine", "constant"):
-            raise ValueError(f"diffusion_lr_schedule must be 'cosine' or 'constant', got {self.diffusion_lr_schedule!r}")
-        if self.diffusion_normalizer not in ("standard", "cdf"):
-            raise ValueError(f"diffusion_normalizer must be 'standard' or 'cdf', got {self.diffusion_normalizer!r}")
+        if self.diffusion_lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"diffusion_lr_schedule must be one of {LR_SCHEDULES}, got {self.diffusion_lr_schedule!r}")
+        if self.diffusion_normalizer not in NORMALIZERS:
+            raise ValueError(f"diffusion_normalizer must be one of {NORMALIZERS}, got {self.diffusion_normalizer!r}")
         for name in ("diffusion_held_out_episodes", "diffusion_realism_every", "diffusion_realism_windows"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
@@ -307,7 +309,8 @@ class _Run:
         if cfg.method != "none":
             model, self.diffusion_info = fit_or_load_diffusion(cfg, self.data, progress=False)
             guided = cfg.method == "coda"
-            scale = adaptive_scale(cfg, model) if cfg.guidance_scale == "auto" else float(cfg.guidance_scale)
+            self.judge = realism_judge(cfg, self.data)  # judges the pools and, with "auto", each probed λ
+            scale = adaptive_scale(model, self.judge) if cfg.guidance_scale == "auto" else float(cfg.guidance_scale)
             self.transform = CODATransform(
                 model, self.actor if guided else None, ratio=cfg.ratio,
                 refresh_every=cfg.refresh_every, num_trajectories=cfg.pool_size,
@@ -318,7 +321,6 @@ class _Run:
             # the on-policy log-likelihood of the pool is scored with the guidance's own log-density
             self.guidance = PolicyGuidance(self.actor, 1.0)
             self.model = model
-            self.judge = realism_judge(cfg, self.data)
         self.step = 0
         self.history: list[dict] = []
         self.evals: list[dict] = []

@@ -231,18 +231,22 @@ def _judge(cfg, fit, held_out):
     return reference, _simulator(cfg)
 
 
-def adaptive_scale(cfg, model: TrajectoryDiffusion) -> AdaptiveScale:
+def adaptive_scale(model: TrajectoryDiffusion, judge) -> AdaptiveScale:
     """``guidance_scale="auto"`` for a MaMuJoCo run: the adaptive lambda, judged by the simulator where there is one.
 
-    A lambda is admissible when its probe's one-step state error (:class:`PhysicsRealism`) is at
-    most 1.25 x the unguided probe's and at most the generator threshold (0.25 data std); without a
-    simulator, the default observation/state check.
+    A lambda is admissible when its probe's one-step state error (:class:`PhysicsRealism`, in the
+    reference's state std) is at most 1.25 x the unguided probe's and at most the generator
+    threshold (0.25 data std). Without a judge (no held-out episodes) or a simulator: the default
+    observation/state check.
+
+    Args:
+        model: the run's diffusion model (its layout reads the probes' channels).
+        judge: ``(reference, simulator)`` of :func:`realism_judge`, or ``None``.
     """
-    simulator = _simulator(cfg)
-    if simulator is None or model._data is None:
+    if judge is None or judge[1] is None:
         return AdaptiveScale()
-    state = model._data["raw"][:, model.layout.slice("state")].double()
-    realism = PhysicsRealism(simulator, model.layout, state.std(0).clamp_min(1e-6).cpu())
+    reference, simulator = judge
+    realism = PhysicsRealism(simulator, model.layout, reference.state_std)
     return AdaptiveScale(realism=realism, realism_tolerance=0.25, realism_max=RealismThresholds().state_error)
 
 
