@@ -1,6 +1,7 @@
 """The MaMuJoCo comparison grid: datasets x methods x seeds (x learners), one thread per run.
 
     python examples/mamujoco_sweep.py --datasets Replay Poor --methods none diffusion coda --seeds 0 1 2
+    python examples/mamujoco_sweep.py --datasets Replay --methods none diffusion coda --guidance-scales auto 0.6
     python examples/mamujoco_sweep.py ... --print-only     # the commands, e.g. to submit on a cluster
     python examples/mamujoco_summary.py --out-dir runs/mamujoco
 
@@ -27,6 +28,9 @@ def parse(argv=None):
     p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
     p.add_argument("--learners", nargs="+", default=["maddpg_bc"], choices=LEARNERS)
     p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p.add_argument("--guidance-scales", nargs="+", default=None, metavar="LAMBDA",
+                   help="one CODA arm per λ ('auto' or a number), each in its own run folder "
+                        "(default: the run config's guidance_scale, 0.6)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     p.add_argument("--print-only", action="store_true", help="print the commands and exit")
     args, rest = p.parse_known_args(argv)
@@ -44,7 +48,8 @@ def parse(argv=None):
             p.error(f"{flag} expects a {kind.__name__}, got {rest[i + 1]!r}")
         i += 2
     try:
-        configs = grid_configs(args.datasets, args.methods, args.seeds, args.learners, **overrides)
+        configs = grid_configs(args.datasets, args.methods, args.seeds, args.learners, args.guidance_scales,
+                               **overrides)
     except ValueError as err:
         p.error(str(err))
     return args, configs

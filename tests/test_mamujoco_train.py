@@ -150,6 +150,23 @@ def test_sweep_skips_finished_and_resumes_interrupted(tiny_vault, tmp_path):
     assert run_grid(configs, jobs=2, echo=lambda *_: None) == {"skipped": 4, "ran": 0, "failed": []}
 
 
+def test_guidance_arms_never_share_a_folder(tmp_path):
+    configs = grid_configs(["Replay"], ["none", "diffusion", "coda"], [0, 1], guidance_scales=["auto", "0.6"],
+                           out_dir=str(tmp_path))
+    # seed by seed, so a sweep stopped part-way has matched seeds of every arm
+    assert [(c.seed, c.name) for c in configs] == [
+        (s, n) for s in (0, 1)
+        for n in ("maddpg_bc-none", "maddpg_bc-diffusion", "maddpg_bc-coda-auto", "maddpg_bc-coda-0.6")]
+    assert len({run_dir(c) for c in configs}) == 8
+    assert {c.guidance_scale for c in configs if c.method == "coda"} == {"auto", "0.6"}
+    assert MaMuJoCoTrainConfig(method="coda", guidance_scale="0.60").name == "maddpg_bc-coda-0.6"
+    assert MaMuJoCoTrainConfig(method="diffusion", guidance_scale="3").name == "maddpg_bc-diffusion"  # λ = 0 anyway
+    with pytest.raises(ValueError, match="share a run folder"):
+        grid_configs(["Replay"], ["coda"], [0], guidance_scales=["0.6", "0.60"])
+    with pytest.raises(ValueError, match="not both"):
+        grid_configs(["Replay"], ["coda"], [0], guidance_scales=["auto"], guidance_scale="1")
+
+
 def _fake_run(root, ds, learner, method, seed, final, evals, history=None, returns=None):
     folder = root / ds / f"{learner}-{method}" / f"seed{seed}"
     folder.mkdir(parents=True)

@@ -26,6 +26,7 @@ import json
 import math
 import os
 import signal
+import subprocess
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -67,6 +68,8 @@ __all__ = [
     "diffusion_config",
     "evaluate_actor",
     "run_dir",
+    "arm_name",
+    "code_version",
 ]
 
 METHODS = ("none", "diffusion", "coda")
@@ -102,7 +105,7 @@ class MaMuJoCoTrainConfig:
         seed: seed of the networks' initialisation, of batch sampling and of generation.
         device: learner and diffusion device (``"cpu"``, ``"cuda"``, ``"auto"``).
         threads: torch intra-op threads of this run.
-        out_dir: root of the run folders (``<out_dir>/<dataset>/<learner>-<method>/seed<k>``).
+        out_dir: root of the run folders (``<out_dir>/<dataset>/<arm>/seed<k>``, :func:`arm_name`).
         diffusion_path: the fitted model (default ``<out_dir>/diffusion/<dataset>.pt``).
         diffusion_fit_steps: fit steps when the model has to be fitted (the paper's "10,000 training
             epochs" on a GPU; here the realism ablation's choice, ``docs/realism.md``).
@@ -219,14 +222,24 @@ class MaMuJoCoTrainConfig:
 
     @property
     def name(self) -> str:
-        return f"{self.learner}-{self.method}"
+        """The run's arm: ``<learner>-<method>``, and for CODA its guidance scale (``maddpg_bc-coda-auto``)."""
+        return arm_name(self.learner, self.method, self.guidance_scale)
 
     def model_path(self) -> Path:
         return Path(self.diffusion_path) if self.diffusion_path else Path(self.out_dir) / "diffusion" / f"{self.dataset}.pt"
 
 
+def arm_name(learner: str, method: str, guidance_scale: str | float = "0.6") -> str:
+    """``<learner>-<method>``; CODA arms add their λ (``"auto"`` or a number as ``%g``), so two λ never share
+    a run folder or a summary cell. Unconditional diffusion samples at λ = 0 whatever the field says."""
+    if method != "coda":
+        return f"{learner}-{method}"
+    scale = guidance_scale if str(guidance_scale) == "auto" else f"{float(guidance_scale):g}"
+    return f"{learner}-{method}-{scale}"
+
+
 def run_dir(cfg: MaMuJoCoTrainConfig) -> Path:
-    """``<out_dir>/<dataset>/<learner>-<method>/seed<k>``."""
+    """``<out_dir>/<dataset>/<arm>/seed<k>`` (the arm: :func:`arm_name`)."""
     return Path(cfg.out_dir) / cfg.dataset / cfg.name / f"seed{cfg.seed}"
 
 
@@ -499,6 +512,19 @@ def train_mamujoco(cfg: MaMuJoCoTrainConfig, progress: bool = True) -> dict:
     return summary
 
 
+def code_version() -> dict:
+    """The git commit of the package's checkout and whether its tracked files differ from it
+    (``{"commit": None}`` outside a git checkout): every arm of a comparison should name one commit."""
+    root = Path(__file__).resolve().parents[2]
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True,
+                               text=True, check=True).stdout.strip() != ""
+    except (OSError, subprocess.CalledProcessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": commit, "dirty": dirty}
+
+
 def _summary(run: _Run, resumed_from, t_setup: float) -> dict:
     cfg = run.cfg
     final = run.evals[-1] if run.evals else None
@@ -510,6 +536,8 @@ def _summary(run: _Run, resumed_from, t_setup: float) -> dict:
         "method": cfg.method,
         "learner": cfg.learner,
         "seed": cfg.seed,
+        "arm": cfg.name,
+        "code": code_version(),
         "sizes": run.sizes,
         "final_return": None if final is None else final["mean"],
         "final_returns": None if final is None else final["returns"],

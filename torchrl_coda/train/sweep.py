@@ -34,17 +34,29 @@ def grid_configs(
     methods: Sequence[str],
     seeds: Sequence[int],
     learners: Sequence[str] = ("maddpg_bc",),
+    guidance_scales: Sequence[str] | None = None,
     **overrides,
 ) -> list[MaMuJoCoTrainConfig]:
-    """One config per (dataset, learner, method, seed); ``overrides`` set the other fields of every run.
+    """One config per (dataset, seed, learner, method[, λ]); ``overrides`` set the other fields of every run.
 
+    Runs are ordered seed by seed within a dataset, so a sweep stopped part-way has matched seeds of
+    every arm. ``guidance_scales`` (e.g. ``("auto", "0.6")``) gives CODA one arm per λ, each in its own
+    run folder (:func:`~torchrl_coda.train.mamujoco.arm_name`); ``None``: the config's ``guidance_scale``.
     The BC-only learner has no use for synthetic data: it gets ``method="none"`` only.
     """
+    if guidance_scales and "guidance_scale" in overrides:
+        raise ValueError("give guidance_scales (one CODA arm per λ) or a guidance_scale override, not both")
     out = []
-    for ds, learner, method, seed in itertools.product(datasets, learners, methods, seeds):
+    for ds, seed, learner, method in itertools.product(datasets, seeds, learners, methods):
         if learner == "bc" and method != "none":
             continue
-        out.append(MaMuJoCoTrainConfig(dataset=ds, learner=learner, method=method, seed=seed, **overrides))
+        scales = guidance_scales if (method == "coda" and guidance_scales) else [None]
+        for scale in scales:
+            extra = {} if scale is None else {"guidance_scale": str(scale)}
+            out.append(MaMuJoCoTrainConfig(dataset=ds, learner=learner, method=method, seed=seed, **overrides, **extra))
+    names = [str(run_dir(c)) for c in out]
+    if len(set(names)) != len(names):
+        raise ValueError(f"two runs of the grid share a run folder: {sorted({n for n in names if names.count(n) > 1})}")
     return out
 
 
