@@ -1,49 +1,75 @@
-"""Summary of the MaMuJoCo comparison: a Markdown table, a bar chart, learning curves and one JSON.
+"""Summary of the MaMuJoCo comparison: Markdown tables, a results page, plots and one JSON.
 
-    python examples/mamujoco_summary.py --out-dir runs/mamujoco --results results/mamujoco --at 10000
+    python examples/mamujoco_summary.py --out-dir runs/mamujoco --results results/mamujoco --page docs/comparison.md
     python examples/mamujoco_summary.py --runs maddpg_bc-none bc-none --at 20000 --results results/mamujoco_learner
 
-Reads every finished run under ``--out-dir`` (``--runs``: only these ``<learner>-<method>`` groups)
-and writes to ``--results``: ``table.md`` (evaluation return at update ``--at``, default each run's
-last, mean ± s.e. over seeds, beside each dataset's mean return), ``bars.png`` (returns as a fraction
-of the dataset mean), ``curves.png`` (evaluation return against updates), ``critic.png`` (mean Q on
-dataset and policy actions against updates, beside the dataset's Monte-Carlo return-to-go) and
-``summary.json`` (all of it, per seed and per episode, with the CODA and learner diagnostics).
+Reads every finished run under ``--out-dir`` (``--runs``: only these arms, ``--datasets``: only these
+datasets) and writes to ``--results``: ``table.md`` (evaluation return at update ``--at``, default
+each run's last, mean ± s.e. over seeds, beside each dataset's mean return), ``paired.md`` (paired
+differences over matched seeds with 95 % t intervals), ``realism.md`` (each synthetic arm's pool
+realism, λ and generation cost), ``bars.png`` (returns as a fraction of the dataset mean),
+``curves.png`` (evaluation return against updates), ``critic.png`` (mean Q on dataset and policy
+actions against updates, beside the dataset's Monte-Carlo return-to-go) and ``summary.json`` (all of
+it, per seed and per episode, with the CODA and learner diagnostics). ``--page`` also writes the
+three tables and the figures as one Markdown page (never edited by hand).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import shlex
+import sys
 from pathlib import Path
 
-from torchrl_coda.train.summary import collect_runs, markdown_table, plot_bars, plot_critic, plot_curves, summarise
+from torchrl_coda.train.summary import arm_of, collect_runs, summarise
+from torchrl_coda.train.summary_plots import plot_bars, plot_critic, plot_curves
+from torchrl_coda.train.summary_tables import markdown_table, paired_table, realism_table, results_page
+
+FIGURES = ("bars.png", "curves.png", "critic.png")
 
 
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out-dir", default="runs/mamujoco", help="the sweep's run root")
-    p.add_argument("--results", default="results/mamujoco", help="where the table, plots and JSON go")
-    p.add_argument("--at", type=int, default=None, help="read every run at its evaluation of this update")
-    p.add_argument("--runs", nargs="+", default=None, metavar="LEARNER-METHOD",
-                   help="only these groups, e.g. maddpg_bc-none bc-none")
+    p.add_argument("--out-dir", default="runs/mamujoco", help="the sweep's run root (default: %(default)s)")
+    p.add_argument("--results", default="results/mamujoco",
+                   help="where the tables, plots and JSON go (default: %(default)s)")
+    p.add_argument("--page", default=None, help="also write the results page here, e.g. docs/comparison.md "
+                   "(default: no page)")
+    p.add_argument("--at", type=int, default=None,
+                   help="read every run at its evaluation of this update (default: each run's last)")
+    p.add_argument("--runs", nargs="+", default=None, metavar="ARM",
+                   help="only these arms, e.g. maddpg_bc-none maddpg_bc-coda-auto (default: all)")
+    p.add_argument("--datasets", nargs="+", default=None, help="only these datasets (default: all)")
     args = p.parse_args(argv)
     runs = collect_runs(args.out_dir)
     if args.runs:
-        runs = [r for r in runs if f"{r['learner']}-{r['method']}" in args.runs]
+        runs = [r for r in runs if arm_of(r) in args.runs]
+    if args.datasets:
+        runs = [r for r in runs if r["dataset"] in args.datasets]
     if not runs:
-        p.error(f"no finished runs under {args.out_dir!r}" + (f" in groups {args.runs}" if args.runs else ""))
+        p.error(f"no finished runs under {args.out_dir!r}" + (f" in arms {args.runs}" if args.runs else "")
+                + (f" on datasets {args.datasets}" if args.datasets else ""))
     summary = summarise(runs, at=args.at)
     out = Path(args.results)
     out.mkdir(parents=True, exist_ok=True)
     table = markdown_table(summary, fractions=True)
     (out / "table.md").write_text(table + "\n")
+    (out / "paired.md").write_text(paired_table(summary) + "\n")
+    (out / "realism.md").write_text(realism_table(summary) + "\n")
     plot_bars(summary, out / "bars.png")
     plot_curves(summary, out / "curves.png")
     plot_critic(summary, out / "critic.png")
-    runs_brief = [{k: r[k] for k in ("dataset", "learner", "method", "seed", "final_return", "final_returns", "path")}
-                  for r in runs]
+    keys = ("dataset", "arm", "learner", "method", "seed", "final_return", "final_returns", "path", "code")
+    runs_brief = [{**{k: r.get(k) for k in keys}, "arm": arm_of(r)} for r in runs]
     (out / "summary.json").write_text(json.dumps({"groups": summary, "runs": runs_brief}, indent=1))
+    if args.page:
+        page = Path(args.page)
+        page.parent.mkdir(parents=True, exist_ok=True)
+        command = "python examples/mamujoco_summary.py " + shlex.join(argv if argv is not None else sys.argv[1:])
+        figures = [os.path.relpath(out / f, page.parent) for f in FIGURES]
+        page.write_text(results_page(summary, command.strip(), figures))
     print(table)
     if "_left_out" in summary:
         print(f"left out (no evaluation at update {args.at}): {summary['_left_out']}")

@@ -17,7 +17,8 @@ from torchrl_coda.data.vault import transitions_to_leaves, write_vault  # noqa: 
 from torchrl_coda import TrajectoryDiffusion  # noqa: E402
 from torchrl_coda.envs import make_mamujoco_env  # noqa: E402
 from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig, run_dir, train_mamujoco  # noqa: E402
-from torchrl_coda.train.summary import collect_runs, markdown_table, mean_se, summarise  # noqa: E402
+from torchrl_coda.train.summary import collect_runs, mean_se, summarise  # noqa: E402
+from torchrl_coda.train.summary_tables import markdown_table  # noqa: E402
 from torchrl_coda.train.sweep import grid_commands, grid_configs, run_status  # noqa: E402
 
 
@@ -193,7 +194,7 @@ def test_summary_mean_and_standard_error_on_hand_made_logs(tmp_path):
     g = summary["Replay"]["methods"]["maddpg_bc-none"]
     assert g["mean"] == pytest.approx(300.0) and g["se"] == pytest.approx(152.7525, rel=1e-5)
     assert [c["step"] for c in g["curve"]] == [5, 10] and g["curve"][0]["mean"] == pytest.approx(150.0)
-    assert math.isnan(summary["Replay"]["methods"]["maddpg_bc-coda"]["se"])
+    assert math.isnan(summary["Replay"]["methods"]["maddpg_bc-coda-0.6"]["se"])  # its λ names the arm
     table = markdown_table(summary)
     assert "300.0 ± 152.8 (n=3)" in table and "50.0 (n=1)" in table
 

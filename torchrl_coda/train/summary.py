@@ -8,8 +8,9 @@ last evaluation or at a given update (``at=``, e.g. to compare 10k-update runs w
 20k-update runs). The learner diagnostics sit beside them: the critic's mean ``Q`` on dataset and on
 policy actions over training against the dataset's Monte-Carlo discounted return-to-go (what a
 converged critic of the behaviour data would give), and the fraction of evaluation episodes that
-fail (return below half the dataset mean). :func:`markdown_table`, :func:`plot_bars`,
-:func:`plot_curves` and :func:`plot_critic` render them.
+fail (return below half the dataset mean). Runs are grouped by arm (learner, method and, for CODA, the
+guidance scale), and :func:`paired_differences` compares arms over matched seeds.
+``train/summary_tables.py`` renders the result as Markdown, ``train/summary_plots.py`` as figures.
 """
 
 from __future__ import annotations
@@ -20,29 +21,54 @@ from collections import defaultdict
 from collections.abc import Sequence
 from pathlib import Path
 
+from torchrl_coda.train.mamujoco import arm_name
+from torchrl_coda.train.paired import paired_difference, seeds_to_finals
+
 __all__ = ["collect_runs", "mean_se", "dataset_mean_return", "discounted_return_to_go", "dataset_q_reference", "summarise",
-           "markdown_table", "plot_bars", "plot_curves", "plot_critic"]
+           "paired_differences", "arm_of", "arm_label", "arms_present", "datasets_of"]
 
 GAMMA = 0.99  # MADDPGBCConfig.gamma: the discount of the critic the Monte-Carlo reference is compared with
 FAILED_FRACTION = 0.5  # an evaluation episode "fails" below this fraction of the dataset mean return
 
-COLOURS = {"maddpg_bc-none": "tab:green", "maddpg_bc-diffusion": "tab:orange", "maddpg_bc-coda": "tab:blue",
-           "bc-none": "tab:gray"}
+ARM_ORDER = ("maddpg_bc-none", "maddpg_bc-diffusion", "maddpg_bc-coda-auto", "maddpg_bc-coda-0.6", "bc-none")
+COLOURS = {"maddpg_bc-none": "tab:green", "maddpg_bc-diffusion": "tab:orange", "maddpg_bc-coda-auto": "tab:blue",
+           "maddpg_bc-coda-0.6": "tab:purple", "bc-none": "tab:gray"}
 METHOD_LABELS = {
     ("maddpg_bc", "none"): "MADDPG+BC",
     ("maddpg_bc", "diffusion"): "+ unconditional diffusion",
     ("maddpg_bc", "coda"): "+ CODA",
     ("bc", "none"): "BC only",
 }
+# the comparisons the table reports as paired differences (a − b over matched seeds)
+PAIRS = (("maddpg_bc-coda-auto", "maddpg_bc-none"), ("maddpg_bc-diffusion", "maddpg_bc-none"),
+         ("maddpg_bc-coda-auto", "maddpg_bc-coda-0.6"), ("maddpg_bc-coda-auto", "maddpg_bc-diffusion"))
+POOL_REALISM_KEYS = ("state_error", "reward_error_rel", "observation_mismatch")
+
+
+def arm_of(run: dict) -> str:
+    """A run's arm (:func:`~torchrl_coda.train.mamujoco.arm_name`): recorded, or rebuilt from its config."""
+    if run.get("arm"):
+        return run["arm"]
+    return arm_name(run["learner"], run["method"], run.get("config", {}).get("guidance_scale", "0.6"))
+
+
+def arm_label(arm: str) -> str:
+    """``"+ CODA (λ auto)"``, ``"+ CODA (λ = 0.6)"``, ``"MADDPG+BC"``, ..."""
+    learner, method, *scale = arm.split("-", 2)
+    label = METHOD_LABELS.get((learner, method), f"{learner}-{method}")
+    if scale:
+        label += " (λ auto)" if scale[0] == "auto" else f" (λ = {scale[0]})"
+    return label
 
 
 def collect_runs(root: str | Path) -> list[dict]:
-    """Every finished run's summary under ``root`` (``<root>/<dataset>/<learner>-<method>/seed<k>/summary.json``)."""
+    """Every finished run's summary under ``root`` (``<root>/<dataset>/<arm>/seed<k>/summary.json``)."""
     runs = []
     for path in sorted(Path(root).glob("*/*/seed*/summary.json")):
         s = json.loads(path.read_text())
         if s.get("finished"):
             s["path"] = str(path.parent)
+            s["finished_at"] = path.stat().st_mtime  # the summary is written when the run ends
             runs.append(s)
     return runs
 
@@ -145,7 +171,8 @@ def _critic_curve(rs: Sequence[dict], every: int = 500) -> list[dict]:
 
 
 def summarise(runs: Sequence[dict], at: int | None = None, q_reference: bool = True) -> dict:
-    """Group runs by dataset and (learner, method): return mean ± s.e., curves, diagnostics.
+    """Group runs by dataset and arm (learner, method and CODA's λ): return mean ± s.e., curves,
+    diagnostics (with the synthetic pools' realism), and the paired differences of :data:`PAIRS`.
 
     Args:
         runs: from :func:`collect_runs`.
@@ -156,7 +183,7 @@ def summarise(runs: Sequence[dict], at: int | None = None, q_reference: bool = T
     groups: dict[str, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
     left_out = defaultdict(int)
     for r in runs:
-        name = f"{r['learner']}-{r['method']}"
+        name = arm_of(r)
         final = _eval_at(r, at)
         if final is None:
             left_out[f"{r['dataset']}/{name}"] += 1
@@ -188,6 +215,8 @@ def summarise(runs: Sequence[dict], at: int | None = None, q_reference: bool = T
                 "stale_pool_logp": _refresh_mean(rs, "stale_pool_logp"),
                 "real_logp": _refresh_mean(rs, "real_logp"),
                 "guidance_scales": sorted({str(r["config"]["guidance_scale"]) for r in rs}),
+                "chosen_guidance_scales": _refresh_values(rs, "guidance_scale"),
+                "pool_realism": {k: _pool_realism_mean(rs, k) for k in POOL_REALISM_KEYS},
                 "failed_episode_fraction": (sum(x < FAILED_FRACTION * ref for x in episodes) / len(episodes)
                                             if ref and episodes else None),
                 "median_episode_return": sorted(episodes)[len(episodes) // 2] if episodes else None,
@@ -198,7 +227,7 @@ def summarise(runs: Sequence[dict], at: int | None = None, q_reference: bool = T
                 diag["final_q_data_over_monte_carlo"] = sum(last_q) / len(last_q) / entry["q_monte_carlo"]
             secs = [r["seconds"] for r in rs]
             entry["methods"][name] = {
-                "label": METHOD_LABELS.get(tuple(name.split("-", 1)), name),
+                "label": arm_label(name),
                 "seeds": [r["seed"] for r in rs],
                 "final_returns": finals,
                 "episode_returns": [r["_final"].get("returns", []) for r in rs],
@@ -210,12 +239,56 @@ def summarise(runs: Sequence[dict], at: int | None = None, q_reference: bool = T
                 "critic_curve": _critic_curve(rs),
                 "diagnostics": diag,
                 "seconds_mean": {k: sum(s.get(k) or 0.0 for s in secs) / len(secs)
-                                 for k in ("train", "eval", "generation", "updates_per_s")},
+                                 for k in ("train", "eval", "generation", "pool_realism", "updates_per_s",
+                                           "generation_fraction_of_train")},
+                "seconds_total": sum(_run_seconds(r) for r in rs),
+                "commits": sorted({str((r.get("code") or {}).get("commit")) for r in rs}),
             }
+        entry["paired"] = paired_differences(entry["methods"], ref)
+        entry["time"] = _time_of([r for rs in by_method.values() for r in rs])
         out[ds] = entry
     if left_out:
         out["_left_out"] = dict(left_out)
     return out
+
+
+def paired_differences(methods: dict, dataset_mean: float | None = None, pairs=PAIRS) -> list[dict]:
+    """``a − b`` of final returns over the seeds both arms ran, for each pair of :data:`PAIRS` present,
+    with its 95 % t interval (:func:`~torchrl_coda.train.paired.paired_difference`) and, given the
+    dataset's mean return, the same as a fraction of it."""
+    out = []
+    for a, b in pairs:
+        if a not in methods or b not in methods:
+            continue
+        d = paired_difference(seeds_to_finals(methods[a]["seeds"], methods[a]["final_returns"]),
+                              seeds_to_finals(methods[b]["seeds"], methods[b]["final_returns"]))
+        frac = {k: d[k] / dataset_mean if dataset_mean else None for k in ("mean", "ci_low", "ci_high")}
+        out.append({"a": a, "b": b, "label": f"{arm_label(a)} − {arm_label(b)}", **d,
+                    "fraction_of_dataset_mean": frac})
+    return out
+
+
+def _run_seconds(run: dict) -> float:
+    return sum(run["seconds"].get(k) or 0.0 for k in ("setup", "train", "eval", "pool_realism"))
+
+
+def _time_of(rs: Sequence[dict]) -> dict:
+    """Run time summed over runs and the wall span from the first run's start (its end less its run
+    time) to the last run's end; the span covers any pauses between sittings."""
+    ends = [r["finished_at"] for r in rs if r.get("finished_at")]
+    starts = [r["finished_at"] - _run_seconds(r) for r in rs if r.get("finished_at")]
+    return {"runs": len(rs), "run_hours": sum(_run_seconds(r) for r in rs) / 3600,
+            "wall_hours": (max(ends) - min(starts)) / 3600 if ends else None}
+
+
+def _refresh_values(rs, key):
+    return [e[key] for r in rs for e in r.get("refreshes", []) if key in e]
+
+
+def _pool_realism_mean(rs, key):
+    vals = [e["pool_realism"][key] for r in rs for e in r.get("refreshes", [])
+            if key in (e.get("pool_realism") or {}) and e["pool_realism"][key] is not None]
+    return sum(vals) / len(vals) if vals else None
 
 
 def _tail_mean_all(rs, key):
@@ -228,115 +301,12 @@ def _refresh_mean(rs, key):
     return sum(vals) / len(vals) if vals else None
 
 
-def _fmt(m, se):
-    if m is None or (isinstance(m, float) and math.isnan(m)):
-        return "–"
-    return f"{m:.1f}" if (se is None or math.isnan(se)) else f"{m:.1f} ± {se:.1f}"
-
-
 def datasets_of(summary: dict) -> list[str]:
     """The dataset entries of a :func:`summarise` result (without its ``"_left_out"`` note)."""
     return [k for k in summary if not k.startswith("_")]
 
 
-def markdown_table(summary: dict, order: Sequence[str] = ("maddpg_bc-none", "maddpg_bc-diffusion", "maddpg_bc-coda",
-                                                           "bc-none"), fractions: bool = False) -> str:
-    """Rows: datasets; columns: the dataset's mean return and each method's return (mean ± s.e., n).
-
-    ``fractions=True`` adds each mean as a percentage of the dataset mean.
-    """
-    summary = {k: summary[k] for k in datasets_of(summary)}
-    present = [m for m in order if any(m in e["methods"] for e in summary.values())]
-    head = ["dataset", "dataset mean"] + [METHOD_LABELS.get(tuple(m.split("-", 1)), m) for m in present]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for ds, e in summary.items():
-        cells = [ds, _fmt(e["dataset_mean_return"], None)]
-        for m in present:
-            g = e["methods"].get(m)
-            pct = (f", {100 * g['fraction_of_dataset_mean']:.0f} %" if fractions and g is not None
-                   and g["fraction_of_dataset_mean"] is not None else "")
-            cells.append("–" if g is None else f"{_fmt(g['mean'], g['se'])} (n={len(g['final_returns'])}{pct})")
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def plot_bars(summary: dict, path: str | Path) -> None:
-    """Paper-style bars: each method's final return as a fraction of the dataset's mean return, ± s.e."""
-    plt = _plt()
-    datasets = datasets_of(summary)
-    order = list(COLOURS)
-    methods = sorted({m for d in datasets for m in summary[d]["methods"]}, key=lambda m: (order.index(m) if m in order else 99, m))
-    fig, ax = plt.subplots(figsize=(2.2 + 1.6 * len(datasets), 3.5))
-    width = 0.8 / max(len(methods), 1)
-    for j, m in enumerate(methods):
-        xs, ys, es = [], [], []
-        for i, ds in enumerate(datasets):
-            g, ref = summary[ds]["methods"].get(m), summary[ds]["dataset_mean_return"]
-            if g is None or not ref:
-                continue
-            xs.append(i + (j - (len(methods) - 1) / 2) * width)
-            ys.append(g["mean"] / ref)
-            es.append(0.0 if math.isnan(g["se"]) else g["se"] / abs(ref))
-        ax.bar(xs, ys, width, yerr=es, capsize=3, label=METHOD_LABELS.get(tuple(m.split("-", 1)), m),
-               color=COLOURS.get(m))
-    ax.axhline(1.0, color="k", lw=0.8, ls="--")
-    ax.set_xticks(range(len(datasets)), datasets)
-    ax.set_ylabel("final return / dataset mean return")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def plot_curves(summary: dict, path: str | Path) -> None:
-    """Evaluation return against updates, one panel per dataset, mean ± s.e. over seeds per method."""
-    plt = _plt()
-    datasets = datasets_of(summary)
-    fig, axes = plt.subplots(1, len(datasets), figsize=(4.2 * len(datasets), 3.4), squeeze=False)
-    for ax, ds in zip(axes[0], datasets):
-        for m, g in sorted(summary[ds]["methods"].items(), key=lambda kv: list(COLOURS).index(kv[0]) if kv[0] in COLOURS else 99):
-            st = [c["step"] for c in g["curve"]]
-            mu = [c["mean"] for c in g["curve"]]
-            se = [0.0 if math.isnan(c["se"]) else c["se"] for c in g["curve"]]
-            line, = ax.plot(st, mu, marker="o", label=g["label"], color=COLOURS.get(m))
-            ax.fill_between(st, [a - b for a, b in zip(mu, se)], [a + b for a, b in zip(mu, se)],
-                            color=line.get_color(), alpha=0.2)
-        if summary[ds]["dataset_mean_return"]:
-            ax.axhline(summary[ds]["dataset_mean_return"], color="k", lw=0.8, ls="--", label="dataset mean")
-        ax.set(title=ds, xlabel="update", ylabel="eval return")
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def plot_critic(summary: dict, path: str | Path) -> None:
-    """Mean ``Q`` on dataset actions (solid) and on policy actions (dashed) against updates, per dataset,
-    for every method with a critic, beside the dataset's Monte-Carlo return-to-go (dotted)."""
-    plt = _plt()
-    datasets = datasets_of(summary)
-    fig, axes = plt.subplots(1, len(datasets), figsize=(4.2 * len(datasets), 3.4), squeeze=False)
-    for ax, ds in zip(axes[0], datasets):
-        for m, g in summary[ds]["methods"].items():
-            pts = g["critic_curve"]
-            if not pts:
-                continue
-            st = [p["step"] for p in pts]
-            line, = ax.plot(st, [p["q_data"] for p in pts], label=f"{g['label']}: Q(s, a_data)", color=COLOURS.get(m))
-            ax.plot(st, [p["q_policy"] for p in pts], ls="--", color=line.get_color(), label=f"{g['label']}: Q(s, a_pi)")
-        if summary[ds].get("q_monte_carlo"):
-            ax.axhline(summary[ds]["q_monte_carlo"], color="k", lw=0.8, ls=":", label="dataset MC return-to-go")
-        ax.set(title=ds, xlabel="update", ylabel="mean Q")
-        ax.legend(fontsize=6)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+def arms_present(summary: dict, order: Sequence[str] = ARM_ORDER) -> list[str]:
+    """The arms of the summary's datasets: those of ``order`` first, in its order, then any others sorted."""
+    found = {m for e in summary.values() for m in e["methods"]}
+    return [m for m in order if m in found] + sorted(found - set(order))

@@ -1,0 +1,103 @@
+"""The comparison's summary: λ arms apart, paired differences with t intervals, pool realism, the page."""
+
+import json
+import math
+
+import pytest
+
+from torchrl_coda.train.paired import paired_difference, t_cdf, t_quantile
+from torchrl_coda.train.summary import arm_label, collect_runs, summarise
+from torchrl_coda.train.summary_tables import paired_table, realism_table
+
+
+@pytest.mark.parametrize("p,df,ref", [(0.975, 1, 12.7062), (0.975, 2, 4.3027), (0.975, 4, 2.7764),
+                                      (0.975, 30, 2.0423), (0.995, 10, 3.1693), (0.9, 5, 1.4759)])
+def test_t_quantile_reference_values(p, df, ref):
+    assert t_quantile(p, df) == pytest.approx(ref, abs=2e-4)
+    assert t_quantile(1 - p, df) == pytest.approx(-ref, abs=2e-4)
+    assert t_cdf(ref, df) == pytest.approx(p, abs=1e-5)
+
+
+def test_paired_difference_over_matched_seeds_only():
+    d = paired_difference({0: 10.0, 1: 20.0, 2: 30.0}, {0: 8.0, 1: 15.0, 2: 31.0, 3: 99.0})
+    assert d["seeds"] == [0, 1, 2] and d["differences"] == [2.0, 5.0, -1.0]
+    # mean 2, std 3, s.e. sqrt(3), t_{0.975, 2} = 4.3027
+    assert d["mean"] == pytest.approx(2.0) and d["se"] == pytest.approx(math.sqrt(3.0))
+    assert d["ci_low"] == pytest.approx(2.0 - 4.3027 * math.sqrt(3.0), abs=1e-3)
+    assert d["ci_high"] == pytest.approx(2.0 + 4.3027 * math.sqrt(3.0), abs=1e-3)
+    one = paired_difference({0: 1.0}, {0: 3.0})
+    assert one["mean"] == -2.0 and math.isnan(one["ci_low"])
+    assert paired_difference({0: 1.0}, {1: 1.0})["n"] == 0
+    with pytest.raises(ValueError, match="level"):
+        paired_difference({}, {}, level=1.5)
+
+
+def _run(root, arm, seed, final, scale="0.6", refreshes=()):
+    learner, method = arm.split("-")[:2]
+    folder = root / "Replay" / arm / f"seed{seed}"
+    folder.mkdir(parents=True)
+    s = {"finished": True, "dataset": "Replay", "learner": learner, "method": method, "seed": seed, "arm": arm,
+         "code": {"commit": "abc123", "dirty": False}, "final_return": final, "final_returns": [final],
+         "history": [{"step": 10, "q_data": 1.0}], "evals": [{"step": 10, "mean": final, "returns": [final]}],
+         "refreshes": list(refreshes), "config": {"vault": str(root / "no.vlt"), "updates": 10, "guidance_scale": scale},
+         "seconds": {"setup": 1.0, "train": 100.0, "eval": 10.0, "generation": 25.0, "pool_realism": 2.0,
+                     "updates_per_s": 0.1, "generation_fraction_of_train": 0.25}}
+    (folder / "summary.json").write_text(json.dumps(s))
+
+
+def _refresh(scale, state, logp):
+    return {"step": 0, "pool_logp": logp, "stale_pool_logp": logp - 1.0, "guidance_scale": scale,
+            "pool_realism": {"state_error": state, "reward_error_rel": state / 2, "observation_mismatch": 0.0}}
+
+
+@pytest.fixture
+def runs(tmp_path):
+    for seed in range(3):
+        _run(tmp_path, "maddpg_bc-none", seed, 100.0 + seed)
+        _run(tmp_path, "maddpg_bc-coda-auto", seed, 110.0 + 2 * seed, "auto",
+             [_refresh(1.0, 0.2, -1.0), _refresh(3.0, 0.3, -0.5)])
+        _run(tmp_path, "maddpg_bc-coda-0.6", seed, 90.0, "0.6", [_refresh(0.6, 0.2, -2.0)])
+    return tmp_path
+
+
+def test_lambda_arms_are_summarised_apart_with_paired_differences(runs):
+    summary = summarise(collect_runs(runs), q_reference=False)
+    methods = summary["Replay"]["methods"]
+    assert set(methods) == {"maddpg_bc-none", "maddpg_bc-coda-auto", "maddpg_bc-coda-0.6"}
+    assert methods["maddpg_bc-coda-auto"]["mean"] == pytest.approx(112.0)
+    assert methods["maddpg_bc-coda-0.6"]["mean"] == pytest.approx(90.0)
+    assert methods["maddpg_bc-coda-auto"]["label"] == arm_label("maddpg_bc-coda-auto") == "+ CODA (λ auto)"
+    d = methods["maddpg_bc-coda-auto"]["diagnostics"]
+    assert d["pool_realism"]["state_error"] == pytest.approx(0.25) and d["chosen_guidance_scales"] == [1.0, 3.0] * 3
+    paired = {(p["a"], p["b"]): p for p in summary["Replay"]["paired"]}
+    assert set(paired) == {("maddpg_bc-coda-auto", "maddpg_bc-none"), ("maddpg_bc-coda-auto", "maddpg_bc-coda-0.6")}
+    auto_none = paired[("maddpg_bc-coda-auto", "maddpg_bc-none")]
+    assert auto_none["differences"] == [10.0, 11.0, 12.0] and auto_none["n"] == 3
+    assert auto_none["ci_low"] == pytest.approx(11.0 - 4.3027 * 1 / math.sqrt(3), abs=1e-3)
+    t = summary["Replay"]["time"]
+    assert t["runs"] == 9 and t["run_hours"] == pytest.approx(9 * 113.0 / 3600)
+    assert "+ CODA (λ auto) − MADDPG+BC | 3 | 11.0 ± 0.6 |" in paired_table(summary)
+    table = realism_table(summary)
+    assert "| Replay | + CODA (λ = 0.6) | 90.0 ± 0.0 | 0.6 | 0.200 | 0.100 | 0.000 | -2.00 / -3.00 | 25% |" in table
+    assert "1–3 (median 3)" in table  # the adaptive arm's λ over its refreshes
+
+
+def test_summary_command_writes_the_page(runs, tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "mamujoco_summary", Path(__file__).resolve().parents[1] / "examples" / "mamujoco_summary.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    out, page = tmp_path / "res", tmp_path / "docs" / "comparison.md"
+    mod.main(["--out-dir", str(runs), "--results", str(out), "--page", str(page),
+              "--runs", "maddpg_bc-none", "maddpg_bc-coda-auto"])
+    text = page.read_text()
+    assert "do not edit by hand" in text and "--page" in text
+    assert "+ CODA (λ auto) − MADDPG+BC" in text and "λ = 0.6" not in text
+    assert "![bars](../res/bars.png)" in text and (out / "bars.png").exists() and (out / "paired.md").exists()
+    saved = json.loads((out / "summary.json").read_text())
+    assert {r["arm"] for r in saved["runs"]} == {"maddpg_bc-none", "maddpg_bc-coda-auto"}
+    with pytest.raises(SystemExit):
+        mod.main(["--out-dir", str(runs), "--results", str(out), "--datasets", "Poor"])
