@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 13's GPU checks in one prepared run, for a lent CUDA machine (the `device` tool), within
+# The GPU checks in one prepared run, for a lent CUDA machine (the `device` tool), within
 # its 15 minutes of device time. Writes at most 8 files into $OUT (default benchmarks/results/gpu):
 #
 #   gpu.txt                 the card, its memory and driver (nvidia-smi)

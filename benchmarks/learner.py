@@ -1,4 +1,4 @@
-"""Updates/s of the MaMuJoCo MADDPG+BC learner against its FLOP floor, the old learner, and with CODA.
+"""Updates/s of the MaMuJoCo MADDPG+BC learner against its FLOP floor, and with CODA.
 
 One *update* is what ``torchrl_coda/train/mamujoco.py`` (``_Run.update``) does: ``rb.sample()`` from a
 TorchRL ``TensorDictReplayBuffer`` (``SliceSampler``, windows of 20 steps), ``loss(batch)``, one backward
@@ -6,21 +6,17 @@ of ``loss_actor + loss_qvalue``, Adam steps for actor and critics (lr 3e-4), ``S
 (τ 0.005). Data: random 2HalfCheetah-shaped transitions (state 17, 2 agents x obs 12, action 3;
 20 episodes of 1000 steps); weights are untrained: the cost does not depend on them.
 
-Learners:
-
-* ``new``      - today's ``MADDPGBCLoss`` (window loss, targets from t+1 inside the window, BRUD on
-                 min(Q1, Q2)), one ``GRUActor`` shared by the agents (Linear 64 -> fused ``nn.GRU`` 64 ->
-                 Linear -> tanh), ``TwinCritic`` 128x128 (K = 2 critics batched);
-* ``baseline`` - the learner it replaced (``benchmarks/baseline_learner.py``, frozen from commit
-                 e1ad745): per-agent ``GRUActor`` with a Python loop over time, ``CentralisedCritic``
-                 256x256 twice through ``TD3BCLoss``'s vmap, target actor restarted on the next-step window.
+The learner (``new``): ``MADDPGBCLoss`` (window loss, targets from t+1 inside the window, BRUD on
+min(Q1, Q2)), one ``GRUActor`` shared by the agents (Linear 64 -> fused ``nn.GRU`` 64 -> Linear ->
+tanh), ``TwinCritic`` 128x128 (K = 2 critics batched). The learner it replaced was compared here
+until it was retired; its figures (``baseline`` in ``benchmarks/results/learner.json``) were measured
+by this script at commit 279da24 (``git show 279da24:benchmarks/baseline_learner.py``).
 
 Arms (``--threads 1,2`` by default):
 
-1. ``configs``: both learners at 32 x 20 and 256 x 20 windows on each thread count. Within one
-   (batch, threads) configuration the repeats of ``new`` and ``baseline`` alternate (the order flips
-   every repeat), and a float32 1024x1024 matmul loop measures the machine's rate *between* the timed
-   repeats at the same thread count. Each configuration also gets its FLOP count per update
+1. ``configs``: the learner at 32 x 20 and 256 x 20 windows on each thread count. A float32
+   1024x1024 matmul loop measures the machine's rate *between* the timed repeats at the same thread
+   count. Each configuration also gets its FLOP count per update
    (``torch.utils.flop_counter.FlopCounterMode`` on one forward + backward; the Adam steps and
    ``SoftUpdate`` are elementwise and count 0), so ``floor = FLOPs / rate`` and
    ``ratio = measured seconds per update / floor``.
@@ -66,9 +62,6 @@ from torchrl.objectives import SoftUpdate
 from tqdm.auto import tqdm
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))  # baseline_learner (also in spawned workers, which re-import this file)
-
-import baseline_learner as old  # noqa: E402
 
 from torchrl_coda import CODATransform, TrajectoryDiffusion  # noqa: E402
 from torchrl_coda.modules import GRUActor, GRUActorConfig, TwinCritic, TwinCriticConfig  # noqa: E402
@@ -81,7 +74,7 @@ BATCHES = (32, 256)
 LR = 3e-4
 TAU = 0.005
 MATMUL_SIZE = 1024
-# the CODA arm's settings (the issue-10 defaults of examples/mamujoco_train.py), spelled out here
+# the CODA arm's settings (the first defaults of examples/mamujoco_train.py), spelled out here
 CODA = dict(ratio=0.5, pool_size=1000, refresh_every=2000, guidance_scale=0.6, diffusion_width=16,
             sampler_steps=40, batch=32, seed=0)
 TARGETS = {"new_256x20_2threads_updates_per_s": 12.0, "new_256x20_2threads_ratio_max": 2.0,
@@ -157,17 +150,7 @@ def make_new(seed: int = 0) -> Learner:
     return Learner("new", loss, opts, SoftUpdate(loss, tau=TAU), actor)
 
 
-def make_baseline(seed: int = 0) -> Learner:
-    """The pre-issue-9 learner, built as ``benchmarks/training_step.py`` (e1ad745) built it."""
-    torch.manual_seed(seed)
-    actor = old.GRUActor(old.GRUActorConfig(N, O, A))
-    loss = old.MADDPGBCLoss(actor, old.CentralisedCritic(old.CentralisedCriticConfig(S, N, A)))
-    opts = (torch.optim.Adam(list(loss.qvalue_network_params.values(True, True)), LR),
-            torch.optim.Adam(actor.parameters(), LR))
-    return Learner("baseline", loss, opts, SoftUpdate(loss, tau=TAU), actor)
-
-
-MAKERS = {"new": make_new, "baseline": make_baseline}
+MAKERS = {"new": make_new}
 
 
 class _GlobalOnly:
@@ -259,8 +242,6 @@ def run_config(learners: dict, buffers: dict, flops: dict, batch: int, threads: 
     out = {"batch": batch, "seq_len": SEQ_LEN, "threads": threads,
            "matmul": {"size": MATMUL_SIZE, "iters": a.matmul_iters, "repeats": rates, "median_rate": rate},
            **{k: summarise(seconds[k], n[k], flops[(k, batch)], rate) for k in learners}}
-    if "new" in out and "baseline" in out:
-        out["speedup_new_over_baseline"] = out["new"]["median_updates_per_s"] / out["baseline"]["median_updates_per_s"]
     return out
 
 
@@ -461,7 +442,7 @@ def main(argv=None) -> dict:
                "coda_over_none": {"ratio": coda["ratio_coda_over_none"],
                                   "met": coda["ratio_coda_over_none"] >= TARGETS["coda_over_none_min"]}}
     result = {
-        "benchmark": "MaMuJoCo MADDPG+BC learner: updates/s, FLOP floor, pre-issue-9 baseline, CODA vs none",
+        "benchmark": "MaMuJoCo MADDPG+BC learner: updates/s, FLOP floor, CODA vs none",
         "date": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "command": " ".join([os.path.relpath(sys.argv[0]) if argv is None else "benchmarks/learner.py",
                              *(sys.argv[1:] if argv is None else argv)]),
@@ -474,8 +455,6 @@ def main(argv=None) -> dict:
         "learners": {
             "new": "torchrl_coda MADDPGBCLoss (window loss, t+1 targets, BRUD on min(Q1,Q2)), GRUActor 64/64 shared "
                    "(fused nn.GRU), TwinCritic 128x128 K=2, Adam 3e-4 x2, SoftUpdate 0.005",
-            "baseline": "benchmarks/baseline_learner.py (frozen from e1ad745): TD3BCLoss subclass, per-agent GRUActor "
-                        "64/64 (Python loop over T), CentralisedCritic 256x256 x2 via vmap, Adam 3e-4 x2, SoftUpdate 0.005",
             "update": "rb.sample() + loss + one backward of loss_actor + loss_qvalue + 2 Adam steps + SoftUpdate",
         },
         "flops": "FlopCounterMode over one forward + backward (matmuls only); floor = FLOPs / median matmul rate "

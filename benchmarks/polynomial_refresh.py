@@ -33,7 +33,8 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "examples"))
 import polynomial_games as ex  # noqa: E402
 
-from torchrl_coda.data import PolynomialDatasetConfig, make_polynomial_dataset  # noqa: E402
+from torchrl_coda.data import PolynomialDatasetConfig  # noqa: E402
+from torchrl_coda.envs import make_polynomial_dataset  # noqa: E402
 from torchrl_coda.envs import make_game  # noqa: E402
 from torchrl_coda.train import largest_return_drop, updates_to_optimum  # noqa: E402
 

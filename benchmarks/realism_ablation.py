@@ -32,7 +32,7 @@ _STD = {"unet": {"dim": 64}, "fit_steps": 4000, "observations": "derived", "norm
 
 VARIANTS: dict[str, dict] = {
     "base": {},
-    # width 64 and a longer fit (the issue measured 0.74 std for these settings on another machine)
+    # width 64 and a longer fit (0.74 std was measured for these settings on another machine)
     "w64": {"unet": {"dim": 64}, "fit_steps": 4000},
     # observations derived from the state by the env's map (25 channels instead of 49)
     "obs_derived_w64": {"unet": {"dim": 64}, "fit_steps": 4000, "observations": "derived"},

@@ -53,7 +53,7 @@ count*, so each repeat is set against a rate measured next to it:
 
 Clocks. Every time is taken on the wall clock (what a user waits for) and on the process CPU
 clock (``time.process_time``: on cores shared with other jobs it counts only the time this process
-ran, so ratios of CPU times are steadier there). The targets of issue 13 are read on the wall
+ran, so ratios of CPU times are steadier there). The speed targets are read on the wall
 clock on free cores; on loaded cores read the CPU-clock ratios beside them.
 
 Weights are untrained but perturbed (seeded) so that the zero-initialised output layer is not

@@ -28,6 +28,7 @@ import torch
 import torch.distributed as dist
 
 from torchrl_coda import DiffusionConfig, PolicyGuidance, TrajectoryDiffusion
+from torchrl_coda.cli import ArgumentParser, check_vault, user_errors
 from torchrl_coda.diffusion.distributed import DistributedConfig, sample_distributed
 from torchrl_coda.modules import GRUActor, GRUActorConfig
 from torchrl_coda.utils import resolve_device
@@ -36,7 +37,7 @@ VAULT = "../shared/datasets/mamujoco/2halfcheetah.vlt"
 
 
 def offline_data(vault: str, uid: str, seed: int):
-    if Path(vault, uid).exists():
+    if Path(vault).exists():
         from torchrl_coda.data import load_vault
 
         return load_vault(vault, uid)
@@ -50,20 +51,34 @@ def offline_data(vault: str, uid: str, seed: int):
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--vault", default=VAULT)
-    p.add_argument("--uid", default="Replay")
-    p.add_argument("--steps", type=int, default=200, help="fit steps (global)")
-    p.add_argument("--batch-size", type=int, default=256, help="global batch of windows")
-    p.add_argument("--num-windows", type=int, default=1024, help="windows to generate (global; not --n: torchrun would take it as one of its own options)")
-    p.add_argument("--guidance-scale", type=float, default=0.6)
-    p.add_argument("--device", default="cpu")
+    p = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--vault", default=VAULT,
+                   help="the vault folder; when it is absent, random-rollout data of the env (default: %(default)s)")
+    p.add_argument("--uid", default="Replay", help="the vault's dataset the model is fitted on (default: %(default)s)")
+    p.add_argument("--steps", type=int, default=200, help="fit steps (global) (default: %(default)s)")
+    p.add_argument("--batch-size", type=int, default=256,
+                   help="global batch of windows, sharded across the ranks (default: %(default)s)")
+    p.add_argument("--num-windows", type=int, default=1024,
+                   help="windows to generate (global; not --n: torchrun would take it as one of its own options) "
+                        "(default: %(default)s)")
+    p.add_argument("--guidance-scale", type=float, default=0.6,
+                   help="λ of the guidance by an untrained GRUActor (0: unguided) (default: %(default)s)")
+    p.add_argument("--device", default="cpu",
+                   help="cpu (gloo), cuda (NCCL, one GPU per local rank) or auto (default: %(default)s)")
     p.add_argument("--autocast", default=None, choices=["bfloat16"],
-                   help="the network's forwards under torch.autocast (DiffusionConfig.autocast; for GPUs)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default="runs/distributed_diffusion")
+                   help="the network's forwards under torch.autocast (DiffusionConfig.autocast; for GPUs) "
+                        "(default: none, float32)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="seed of the model, the fit's batch streams and the generation (default: %(default)s)")
+    p.add_argument("--out", default="runs/distributed_diffusion",
+                   help="path prefix of rank 0's <out>.pt checkpoint and <out>.json results (default: %(default)s)")
     a = p.parse_args(argv)
-    device = resolve_device(a.device)
+    try:
+        if Path(a.vault).exists():  # (an absent vault is the fallback to random rollouts)
+            check_vault(a.vault, a.uid, uid_flag="--uid")
+        device = resolve_device(a.device)
+    except ValueError as err:
+        p.error(str(err))
     if device.type == "cuda":
         torch.cuda.set_device(int(os.environ.get("LOCAL_RANK", 0)))
         device = torch.device("cuda", torch.cuda.current_device())
@@ -103,4 +118,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    with user_errors():  # a vault with truncated files: one line, not a traceback
+        main()

@@ -27,6 +27,7 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import set_recurrent_mode
 
+from torchrl_coda.cli import ArgumentParser, user_errors
 from torchrl_coda.train.diagnostics import ContextLimitedPolicy, rollout_returns
 from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig, _Run, make_env
 
@@ -38,12 +39,19 @@ def _episode_stats(ro) -> dict:
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--run", required=True, help="a run folder of examples/mamujoco_train.py")
-    p.add_argument("--contexts", type=int, nargs="+", default=[20, 1])
-    p.add_argument("--episodes", type=int, default=None)
-    p.add_argument("--out", default=None, help="JSON path (default <run>/eval_context.json)")
+    p = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--run", required=True, help="a run folder of examples/mamujoco_train.py, with its "
+                   "checkpoint.pt (required)")
+    p.add_argument("--contexts", type=int, nargs="+", default=[20, 1], metavar="K",
+                   help="GRU contexts k to evaluate besides the carried state, each >= 1 (default: 20 1)")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="evaluation episodes per mode (default: the run's own eval_episodes)")
+    p.add_argument("--out", default=None, help="JSON path (default: <run>/eval_context.json)")
     args = p.parse_args(argv)
+    if any(k < 1 for k in args.contexts):
+        p.error(f"--contexts must all be >= 1, got {args.contexts}")
+    if args.episodes is not None and args.episodes < 1:
+        p.error(f"--episodes must be >= 1, got {args.episodes}")
     torch.set_num_threads(1)
     run_path = Path(args.run)
     ckpt = run_path / "checkpoint.pt"
@@ -78,4 +86,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    with user_errors():
+        main()

@@ -11,14 +11,21 @@ from __future__ import annotations
 
 import json
 
-from torchrl_coda.cli import config_from_args
+from torchrl_coda.cli import check_vault, config_from_args, user_errors
 from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig, fit_or_load_diffusion
+from torchrl_coda.utils import resolve_device
+
+
+def _check(kw: dict) -> None:
+    """Fail before any work on an absent vault or dataset, or e.g. CUDA absent."""
+    check_vault(kw["vault"], kw["dataset"])
+    resolve_device(kw["device"])
 
 
 def main(argv=None) -> dict:
     import torch
 
-    cfg = config_from_args(MaMuJoCoTrainConfig, argv, description=__doc__)
+    cfg = config_from_args(MaMuJoCoTrainConfig, argv, description=__doc__, check=_check)
     torch.set_num_threads(cfg.threads)
     _, info = fit_or_load_diffusion(cfg)
     print(json.dumps(info))
@@ -26,4 +33,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    with user_errors():  # a vault with truncated files: one line, not a traceback
+        main()

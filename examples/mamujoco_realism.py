@@ -24,7 +24,7 @@ import torch
 from tqdm.auto import tqdm
 
 from torchrl_coda import PolicyGuidance, TrajectoryDiffusion
-from torchrl_coda.cli import config_from_args
+from torchrl_coda.cli import check_vault, config_from_args, user_errors
 from torchrl_coda.envs.mamujoco_physics import MuJoCoSimulator, mamujoco_observation_index
 from torchrl_coda.modules.behaviour_actors import load_behaviour_actors
 from torchrl_coda.realism import (
@@ -83,7 +83,8 @@ class RealismConfig:
 
 
 def main(argv=None) -> dict:
-    cfg = config_from_args(RealismConfig, argv, description=__doc__)
+    cfg = config_from_args(RealismConfig, argv, description=__doc__,
+                           check=lambda kw: check_vault(kw["vault"], kw["dataset"]))
     torch.set_num_threads(cfg.threads)
     t0 = time.perf_counter()
     model = TrajectoryDiffusion.load(cfg.model)
@@ -186,4 +187,5 @@ def plot_report(result: dict, path: Path) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    with user_errors():  # a vault with truncated files: one line, not a traceback
+        main()

@@ -13,7 +13,7 @@ Beside the sweep, for each policy and seed, the adaptive scale (``AdaptiveScale`
 ``--probe-trajectories`` per lambda of ``--adaptive-grid``, realism by the observation/state
 consistency learned from the vault) picks lambda and generates the same number of trajectories;
 the JSON records each choice, the probe's likelihoods and realism, and its seconds. ``--before``
-also sweeps the score as it was taken before issue 11 (through the CDF normaliser), for the
+also sweeps the score as it was taken before the guidance fix at the bounds (through the CDF normaliser), for the
 before/after figure.
 
 Data: the shared vault ``../shared/datasets/mamujoco/2halfcheetah.vlt`` (``--uid``, default
@@ -39,7 +39,7 @@ from tensordict.nn import TensorDictModule
 from tqdm.auto import tqdm
 
 from torchrl_coda import DiffusionConfig, PolicyGuidance, TrajectoryDiffusion
-from torchrl_coda.cli import config_from_args
+from torchrl_coda.cli import check_vault, config_from_args, user_errors
 from torchrl_coda.data import load_vault
 from torchrl_coda.diffusion.guidance import policy_log_prob
 from torchrl_coda.diffusion.sampler import HeunSamplerConfig
@@ -55,7 +55,30 @@ VAULT = REPO.parent / "shared" / "datasets" / "mamujoco" / "2halfcheetah.vlt"
 
 @dataclass
 class Config:
-    """Sweep settings (paper: H = 20, 2048 trajectories, 8 seeds; smaller here for a CPU)."""
+    """Sweep settings (paper: H = 20, 2048 trajectories, 8 seeds; smaller here for a CPU).
+
+    Args:
+        vault: the vault folder; when it is absent the data are random-action rollouts instead.
+        uid: the vault's dataset the model is fitted on (``Replay``, ``Good``, ``Medium``, ``Poor``).
+        horizon: window length H of the diffusion model.
+        diffusion_steps: fit steps of the diffusion model.
+        batch_size: windows per fit step.
+        lr: Adam learning rate of the fit.
+        scales: guidance scales lambda of the sweep (0: unguided diffusion).
+        trajectories: trajectories sampled per (policy, lambda, seed), and per adaptive round.
+        seeds: sampling seeds per (policy, lambda); the plot shows their mean and standard error.
+        sampler_steps: Heun steps of the sampler.
+        random_episodes: 200-step random-action episodes of the fallback data (vault absent).
+        adaptive_grid: candidate lambdas of the adaptive scale (increasing, starting at 0).
+        probe_trajectories: trajectories the adaptive scale samples per candidate lambda.
+        realism_tolerance: the adaptive scale admits a lambda whose realism mismatch is at most
+            ``1 + realism_tolerance`` times lambda = 0's.
+        before: also sweep the score taken through the CDF normaliser (as before the guidance fix at the bounds).
+        seed: seed of the fit, the random actor and the sampling seeds.
+        device: where the model samples and the policies run (``cpu``, ``cuda``, ``auto``).
+        out: output folder (``steering.json``, ``steering.png``, ``diffusion.pt``).
+        quick: tiny settings for a smoke run (overrides the sizes above).
+    """
 
     vault: str = str(VAULT)
     uid: str = "Replay"
@@ -71,7 +94,7 @@ class Config:
     adaptive_grid: tuple[float, ...] = AdaptiveScale.grid
     probe_trajectories: int = AdaptiveScale.probe_trajectories
     realism_tolerance: float = AdaptiveScale.realism_tolerance
-    before: bool = False  # also sweep the score through the CDF normaliser (before issue 11)
+    before: bool = False  # also sweep the score through the CDF normaliser (before the guidance fix at the bounds)
     seed: int = 0
     device: str = "cpu"  # where the model samples and the policies run ("cuda", "auto")
     out: str = "outputs/steering"
@@ -85,7 +108,7 @@ class Config:
 
 
 class ThroughNormaliser(PolicyGuidance):
-    """The score before issue 11, for the before/after comparison: differentiated w.r.t. the
+    """The score before the guidance fix at the bounds, for the before/after comparison: differentiated w.r.t. the
     normalised actions through the inverse CDF (zero on the flat segments at +-1), NaN/inf
     set to zero."""
 
@@ -251,9 +274,17 @@ def plot(report: dict, out: str) -> str:
     return path
 
 
+def _check(kw: dict) -> None:
+    """Fail before any work on a dataset the vault lacks (an absent vault is the fallback) or e.g. CUDA absent."""
+    if Path(kw["vault"]).exists():
+        check_vault(kw["vault"], kw["uid"], uid_flag="--uid")
+    resolve_device(kw["device"])
+
+
 def parse_args(argv=None) -> Config:
-    return config_from_args(Config, argv, description=__doc__, check=lambda kw: resolve_device(kw["device"]))
+    return config_from_args(Config, argv, description=__doc__, check=_check)
 
 
 if __name__ == "__main__":
-    main(parse_args())
+    with user_errors():  # a vault with truncated files: one line, not a traceback
+        main(parse_args())

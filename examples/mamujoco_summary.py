@@ -23,6 +23,7 @@ import shlex
 import sys
 from pathlib import Path
 
+from torchrl_coda.cli import ArgumentParser, user_errors
 from torchrl_coda.train.summary import arm_of, collect_runs, summarise
 from torchrl_coda.train.summary_plots import plot_bars, plot_critic, plot_curves
 from torchrl_coda.train.summary_tables import markdown_table, paired_table, realism_table, results_page
@@ -31,7 +32,7 @@ FIGURES = ("bars.png", "curves.png", "critic.png")
 
 
 def main(argv=None) -> dict:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out-dir", default="runs/mamujoco", help="the sweep's run root (default: %(default)s)")
     p.add_argument("--results", default="results/mamujoco",
                    help="where the tables, plots and JSON go (default: %(default)s)")
@@ -77,4 +78,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    with user_errors():  # e.g. a run's vault gone or truncated (its returns are read): one line
+        main()

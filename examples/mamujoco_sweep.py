@@ -18,20 +18,34 @@ import argparse
 import os
 import sys
 
+from torchrl_coda.cli import ArgumentParser, check_vault, name_the_flag, show_default, user_errors
 from torchrl_coda.train.mamujoco import LEARNERS, METHODS, MaMuJoCoTrainConfig
 from torchrl_coda.train.sweep import grid_commands, grid_configs, run_grid
 
 
+EPILOG = """\
+run flags: any other --flag value is passed to every run, as a field of MaMuJoCoTrainConfig (the flags of
+examples/mamujoco_train.py, listed with their meaning and default by `python examples/mamujoco_train.py
+--help`), e.g. --updates 10000 --eval-every 5000 --device cuda --vault DIR.vlt."""
+
+
 def parse(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--datasets", nargs="+", default=["Replay", "Poor"])
-    p.add_argument("--methods", nargs="+", default=list(METHODS), choices=METHODS)
-    p.add_argument("--learners", nargs="+", default=["maddpg_bc"], choices=LEARNERS)
-    p.add_argument("--seeds", nargs="+", type=int, default=[0, 1, 2])
+    p = ArgumentParser(description=__doc__, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    datasets, methods, learners, seeds = ["Replay", "Poor"], list(METHODS), ["maddpg_bc"], [0, 1, 2]
+    p.add_argument("--datasets", nargs="+", default=datasets,
+                   help="vault datasets (uids), one diffusion model and one set of runs each "
+                        f"(default: {show_default(datasets)})")
+    p.add_argument("--methods", nargs="+", default=methods, choices=METHODS,
+                   help="none: offline data only, diffusion: + unguided synthetic data, coda: + policy-guided "
+                        f"(default: {show_default(methods)})")
+    p.add_argument("--learners", nargs="+", default=learners, choices=LEARNERS,
+                   help=f"maddpg_bc, or bc (the BC term alone; method none only) (default: {show_default(learners)})")
+    p.add_argument("--seeds", nargs="+", type=int, default=seeds, help=f"run seeds (default: {show_default(seeds)})")
     p.add_argument("--guidance-scales", nargs="+", default=None, metavar="LAMBDA",
                    help="one CODA arm per λ ('auto' or a number), each in its own run folder "
                         "(default: the run config's guidance_scale, 0.6)")
-    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
+    p.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
+                   help="runs side by side, one thread each (default: the number of cores, %(default)s)")
     p.add_argument("--print-only", action="store_true", help="print the commands and exit")
     args, rest = p.parse_known_args(argv)
     fields = {f.replace("_", "-"): f for f in MaMuJoCoTrainConfig.__dataclass_fields__}
@@ -50,8 +64,11 @@ def parse(argv=None):
     try:
         configs = grid_configs(args.datasets, args.methods, args.seeds, args.learners, args.guidance_scales,
                                **overrides)
+        if not args.print_only:  # (printed commands may run where the vault is)
+            for vault, dataset in dict.fromkeys((c.vault, c.dataset) for c in configs):
+                check_vault(vault, dataset, uid_flag="--datasets")  # before any run starts
     except ValueError as err:
-        p.error(str(err))
+        p.error(name_the_flag(MaMuJoCoTrainConfig, str(err)))
     return args, configs
 
 
@@ -68,4 +85,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    with user_errors():
+        main()

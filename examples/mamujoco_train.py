@@ -18,13 +18,15 @@ from __future__ import annotations
 
 import json
 
-from torchrl_coda.cli import config_from_args
+from torchrl_coda.cli import check_vault, config_from_args, user_errors
 from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig, run_dir, train_mamujoco
 from torchrl_coda.utils import resolve_device
 
 
 def _check(kw: dict) -> None:
-    resolve_device(kw["device"])  # fail before any work if e.g. CUDA is absent
+    """Fail before any work (no run folder made) on an absent vault or dataset, or e.g. CUDA absent."""
+    check_vault(kw["vault"], kw["dataset"])
+    resolve_device(kw["device"])
 
 
 def main(argv=None) -> dict:
@@ -36,4 +38,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    with user_errors():  # a vault with truncated files: one line, not a traceback
+        main()

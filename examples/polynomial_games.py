@@ -43,7 +43,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 import torch
 
-from torchrl_coda.cli import config_from_args
+from torchrl_coda.cli import config_from_args, user_errors
 from torchrl_coda.envs import make_game
 from torchrl_coda.train.summary import mean_se
 from torchrl_coda.train.polynomial_games import (  # noqa: F401 - re-exported for tests and benchmarks
@@ -188,4 +188,5 @@ def parse_args(argv=None) -> PolynomialExperimentConfig:
 
 
 if __name__ == "__main__":
-    main(parse_args())
+    with user_errors():
+        main(parse_args())

@@ -32,6 +32,8 @@ from torchrl.envs.utils import step_mdp
 from torchrl.objectives import SoftUpdate
 from tqdm.auto import tqdm
 
+from torchrl_coda.cli import ArgumentParser, check_vault, field_descriptions, show_default, user_errors
+
 # --- CODA ---
 from torchrl_coda import CODATransform, DiffusionConfig, TrajectoryDiffusion
 from torchrl_coda.data import VaultDataset
@@ -50,7 +52,30 @@ VAULT = REPO.parent / "shared" / "datasets" / "mamujoco" / "2halfcheetah.vlt"
 
 @dataclass
 class Config:
-    """Run settings (paper Table "MADDPG + BC"; CODA: horizon 21 so 20-step windows fit)."""
+    """Run settings (paper Table "MADDPG + BC"; CODA: horizon 21 so 20-step windows fit).
+
+    Args:
+        vault: the vault folder, used when it exists (else random-action rollouts of the env).
+        uid: the vault's dataset (``Replay``, ``Good``, ``Medium``, ``Poor``).
+        coda: mix CODA's policy-guided synthetic windows into every batch (``--no-coda``: the baseline).
+        updates: gradient updates of MADDPG+BC.
+        batch_size: windows per batch.
+        seq_len: window length L, the GRU's training window.
+        lr: Adam learning rate of the actor and the critics.
+        tau: soft target update rate τ.
+        diffusion_steps: fit steps of the diffusion model.
+        diffusion_width: U-Net width of the diffusion model.
+        sampler_steps: Heun steps of the sampler.
+        ratio: synthetic fraction α of each batch.
+        refresh_every: updates between regenerations of the synthetic pool.
+        num_trajectories: windows generated per regeneration.
+        guidance_scale: λ of the policy guidance toward the current actor.
+        eval_episodes: evaluation episodes at the end (0: no evaluation).
+        random_episodes: random-action episodes of the fallback dataset (vault absent).
+        random_episode_len: steps per fallback episode.
+        seed: seed of the networks, the data sampling and the generation.
+        device: learner and diffusion model device (``cpu``, ``cuda``, ``auto``); the buffer stays on CPU.
+    """
 
     vault: str = str(VAULT)  # used when it exists
     uid: str = "Replay"
@@ -211,19 +236,26 @@ def main(cfg: Config, out: str | None) -> dict:
 
 
 def parse_args(argv=None) -> tuple[Config, str | None]:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="tiny settings, no evaluation (< 60 s)")
     p.add_argument("--no-coda", action="store_true", help="the same loop without CODA")
-    p.add_argument("--out", default=None, help="JSON with losses and timings")
+    p.add_argument("--out", default=None, help="JSON with losses and timings (default: none, not written)")
+    descriptions, quick = field_descriptions(Config), Config.quick()
     for name, field in Config.__dataclass_fields__.items():
         if name == "coda":
             continue
-        p.add_argument(f"--{name.replace('_', '-')}", type=type(field.default), default=None)
+        shown = show_default(field.default)
+        if getattr(quick, name) != field.default:
+            shown += f"; with --quick: {show_default(getattr(quick, name))}"
+        p.add_argument(f"--{name.replace('_', '-')}", type=type(field.default), default=None,
+                       help=f"{descriptions.get(name, '')} (default: {shown})".strip().replace("%", "%%"))
     args = p.parse_args(argv)
     overrides = {k: v for k, v in vars(args).items() if k in Config.__dataclass_fields__ and v is not None}
     overrides["coda"] = not args.no_coda
     cfg = Config.quick(**overrides) if args.quick else Config(**overrides)
     try:
+        if Path(cfg.vault).exists():  # (an absent vault is the fallback to random rollouts)
+            check_vault(cfg.vault, cfg.uid, uid_flag="--uid")
         resolve_device(cfg.device)  # fail before any work if e.g. CUDA is absent
     except ValueError as err:
         p.error(str(err))
@@ -231,4 +263,5 @@ def parse_args(argv=None) -> tuple[Config, str | None]:
 
 
 if __name__ == "__main__":
-    main(*parse_args())
+    with user_errors():  # a vault with truncated files: one line, not a traceback
+        main(*parse_args())

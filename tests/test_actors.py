@@ -29,10 +29,11 @@ def test_window_mode_is_one_fused_gru_and_resets_inside_a_window():
         # ... and equals a fresh window started at t = 7
         fresh = actor(TensorDict({("agent", "observation"): obs[:, 7:]}, [4, 13]))["agent", "action"]
         torch.testing.assert_close(act[:, 7:], fresh, atol=1e-6, rtol=0)
-    # step mode (the default) carries ("agent", "rhs") and gives the same actions
+    # step mode (the default) carries ("agent", "rhs") and gives the same actions; its first step has no
+    # hidden state, so it must say it is an episode start (a window starts from a zero state)
     outs, h = [], None
     for t in range(20):
-        step = TensorDict({("agent", "observation"): obs[:, t], "is_init": is_init[:, t]}, [4])
+        step = TensorDict({("agent", "observation"): obs[:, t], "is_init": is_init[:, t] | (t == 0)}, [4])
         if h is not None:
             step["agent", "rhs"] = h
         actor(step)

@@ -1,4 +1,4 @@
-"""Adaptive guidance scale (issue 11, part 2): lambda chosen per round from a probe of a log grid."""
+"""Adaptive guidance scale: lambda chosen per round from a probe of a log grid."""
 
 import math
 

@@ -43,20 +43,17 @@ def test_learner_benchmark_quick(tmp_path):
     assert len(r["notes"]["load"]["getloadavg_before"]) == len(r["notes"]["load"]["getloadavg_after"]) == 3
     assert sorted((c["batch"], c["threads"]) for c in r["configs"]) == [(32, 1), (256, 1)]
     for c in r["configs"]:
-        assert len(c["matmul"]["repeats"]) == 2 * r["settings"]["repeats"]  # one before every timed repeat
-        for name in ("new", "baseline"):
-            arm = c[name]
-            assert len(arm["seconds_per_update"]) == r["settings"]["repeats"]
-            assert arm["flops_per_update"] > 0 and arm["floor_s"] > 0 and arm["ratio"] > 0
-        # the old learner does more matmul work per update (256x256 critics, a restarted target window)
-        assert c["baseline"]["flops_per_update"] > c["new"]["flops_per_update"]
+        assert len(c["matmul"]["repeats"]) == r["settings"]["repeats"]  # one before every timed repeat
+        arm = c["new"]
+        assert len(arm["seconds_per_update"]) == r["settings"]["repeats"]
+        assert arm["flops_per_update"] > 0 and arm["floor_s"] > 0 and arm["ratio"] > 0
     side = r["side_by_side"]
     assert side["processes"] == 2 and [p["threads"] for p in side["per_process"]] == [1, 1]
     coda = r["coda"]
     assert coda["transform"]["ratio"] == 0.5 and coda["transform"]["refresh_every"] == 2000
     assert coda["diffusion"]["horizon"] == 21 and coda["diffusion"]["heun_steps"] == 40
     assert all(t > 0 for t in coda["generation_round_s"]) and coda["ratio_coda_over_none"] > 0
-    assert len(r["table"]) == 2 * 2 + 2
+    assert len(r["table"]) == 2 + 2  # two window sizes, two side-by-side processes
     _positive_rates(r)
 
 
@@ -90,38 +87,3 @@ def test_sampler_benchmark_quick(tmp_path):
     assert r["notes"]["autocast"] == "bfloat16" and "unguided_over_unguided_bf16" in r["ratios"]
     close = r["notes"]["bf16_vs_fp32_samples"]  # bfloat16 forwards, the same noise: close samples
     assert 0 < close["max_abs_diff_normalised"] < 0.5 and close["max_abs_diff_channel_mean"] < 0.1
-
-
-def test_forward_bound_benchmark_quick(tmp_path):
-    out = tmp_path / "forward_bound.json"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run(
-        [sys.executable, str(REPO / "benchmarks" / "forward_bound.py"), "--threads", "1", "--n", "8",
-         "--repeats", "2", "--out", str(out)],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=180,
-    )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    r = json.loads(out.read_text())
-    has_kd = "k_diffusion" in r["all_seconds"]
-    assert {"bare", "unguided"} <= set(r["all_seconds"]) and all(len(v) == 2 for v in r["all_seconds"].values())
-    assert has_kd == ("skipped" not in r["k_diffusion"]) == (r["k_diffusion_over_ours_bound"] is not None)
-    # 11 LayerNorm + SiLU sites (2 per residual block, 5 blocks, and the output norm) at their shapes
-    sites = r["sites"]
-    assert len(sites) == 11 and sites[-1]["site"] == "out_norm"
-    assert sum(s["embedding"] for s in sites) == 5
-    assert {s["rows"] for s in sites} == {8 * 20, 8 * 10} and {s["width"] for s in sites} == {16, 32, 64}
-    assert r["norm_silu_elements_per_forward"] == sum(s["rows"] * s["width"] for s in sites)
-    prof = r["profile"]["ms_per_forward"]
-    assert set(prof) == {"gemm", "silu", "layer_norm", "rest"} and prof["gemm"] > 0 and prof["silu"] > 0
-    ms = r["ms_per_call"]
-    assert 0 < ms["gemm"] < ms["forward"] and abs(ms["gemm"] + ms["elementwise_now"] - ms["forward"]) < 1e-9
-    compiled = "fused_norm_silu_ns" in sites[0]
-    assert compiled == ("skipped" not in r["kernels"] and "failed" not in r["kernels"])
-    if compiled:  # the hand-written kernels compute the same function as PyTorch's ops
-        assert all(s["fused_max_abs_error"] < 1e-5 and s["avx2_silu_max_abs_error"] < 1e-5 for s in sites)
-    if has_kd:
-        bounds = r["k_diffusion_over_ours_bound"]
-        # the "now" bound re-adds the measured elementwise time: it is the measured per-call ratio
-        per_call_now = ms["k_diffusion_call"] / ms["sampler_call"]
-        assert abs(bounds["now"] - per_call_now) < 1e-6 * per_call_now
-        assert bounds["gemms_only"] >= max(bounds.values())

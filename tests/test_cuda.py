@@ -1,4 +1,4 @@
-"""The GPU path (issue 13, item 4): the pipeline on a CUDA device, against the CPU where it can be.
+"""The GPU path: the pipeline on a CUDA device, against the CPU where it can be.
 
 Skipped without CUDA (CI has none). On a GPU machine, ``python -m pytest -q tests/test_cuda.py``
 (or ``bash benchmarks/device_check.sh``, which runs this file and the GPU benchmarks). TF32 is

@@ -202,3 +202,19 @@ def test_concurrent_builds_of_one_cache(tmp_path):
     data = VaultDataset(tmp_path / "v.vlt", "toy", batch_size=4, root=tmp_path / "cache")
     assert len(data) == sum(LENGTHS)
     assert not [p for p in (tmp_path / "cache").rglob(".*tmp-*")]  # no leftovers
+
+
+def test_an_absent_dataset_lists_the_available_ones(tmp_path, monkeypatch):
+    from torchrl_coda.data.datasets import open_vault
+    from torchrl_coda.data.vault import VaultNotFoundError
+
+    monkeypatch.setenv("TORCHRL_CODA_VAULT_CACHE", str(tmp_path / "cache"))
+    _toy_vault(tmp_path / "v.vlt")
+    with pytest.raises(VaultNotFoundError, match=r"^no dataset 'Expert' in v.vlt; available: toy$") as info:
+        open_vault(tmp_path / "v.vlt", "Expert")
+    assert (info.value.uid, info.value.available) == ("Expert", ["toy"])
+    with pytest.raises(FileNotFoundError, match="vault '.*absent.vlt' not found"):
+        open_vault(tmp_path / "absent.vlt", "toy")
+    with pytest.raises(VaultNotFoundError, match="no dataset 'Expert'"):  # the dataset class too
+        VaultDataset(tmp_path / "v.vlt", "Expert", root=tmp_path / "cache")
+    assert not (tmp_path / "cache").exists() or not any((tmp_path / "cache").rglob(".complete.json"))

@@ -1,4 +1,4 @@
-"""Determinism (issue #6): the same seeds give bit-identical samples, fits, example curves and
+"""Determinism: the same seeds give bit-identical samples, fits, example curves and
 CODATransform batches. (The collector's determinism test lives in tests/test_collector.py.)"""
 
 import importlib

@@ -1,4 +1,4 @@
-"""Scale-out on torch.distributed (issue 13, item 3): a DDP fit and sharded generation on 2 CPU
+"""Scale-out on torch.distributed: a DDP fit and sharded generation on 2 CPU
 processes (``torchrun`` with gloo), against the single-process computations they must equal.
 
 Two ``torchrun --standalone --nproc_per_node 2`` jobs of ``tests/distributed_worker.py`` are

@@ -1,7 +1,7 @@
-"""Policy guidance at the action bounds (issue 11, part 1).
+"""Policy guidance at the action bounds.
 
 The CDF normaliser maps actions piled up exactly at +-1 to flat segments of its inverse, so a
-score taken through the inverse (the code before issue 11) is exactly zero there. Guidance now
+score taken through the inverse (as the code first did) is exactly zero there. Guidance now
 takes the score w.r.t. the constrained actions (paper Algorithm 1): saturated actions of data
 whose policy acts in the interior are pulled inward.
 """
@@ -51,7 +51,7 @@ def tanh_normal(loc, scale):
 
 
 class ThroughNormaliser(PolicyGuidance):
-    """The score before issue 11: differentiated w.r.t. the normalised actions, through the
+    """The score as it was first taken: differentiated w.r.t. the normalised actions, through the
     inverse CDF, and NaN/inf silently set to zero."""
 
     def gradient(self, denoised, layout, normalizer):

@@ -1,4 +1,4 @@
-"""Numerical safety of policy guidance (issue #6): a lambda sweep stays finite and inside the box.
+"""Numerical safety of policy guidance: a lambda sweep stays finite and inside the box.
 
 Deterministic actors (Gaussian surrogate) and TorchRL ``ProbabilisticActor`` (TanhNormal),
 including policies whose mean sits on the boundary of the action box (+-1), on a one-step

@@ -1,4 +1,4 @@
-"""Lifecycle traps of CODATransform / CODACollector (issue 12): priorities, replacing the synthetic
+"""Lifecycle traps of CODATransform / CODACollector: priorities, replacing the synthetic
 set, restored pools, unknown keys, synthetic terminals, prefetch, refresh logs."""
 
 import logging

@@ -3,7 +3,8 @@ import math
 import pytest
 import torch
 
-from torchrl_coda.data import PolynomialDatasetConfig, make_polynomial_dataset, uniform_batch_sampler
+from torchrl_coda.data import PolynomialDatasetConfig, uniform_batch_sampler
+from torchrl_coda.envs import make_polynomial_dataset
 from torchrl_coda.envs import brud_field_multiplication, brud_fixed_point_twin_peaks, make_game
 from torchrl_coda.modules import BiasActor, BiasActorConfig, KnownRewardCritic
 from torchrl_coda.objectives import MADDPGLoss, brud_splice

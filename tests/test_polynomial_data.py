@@ -1,7 +1,8 @@
 import pytest
 import torch
 
-from torchrl_coda.data import PolynomialDatasetConfig, make_polynomial_dataset, sample_behaviour_actions, uniform_batch_sampler
+from torchrl_coda.data import PolynomialDatasetConfig, sample_behaviour_actions, uniform_batch_sampler
+from torchrl_coda.envs import make_polynomial_dataset
 from torchrl_coda.data.polynomial import BEHAVIOURS
 from torchrl_coda.envs import brud_field_multiplication, brud_fixed_point_twin_peaks, brud_gradient, make_game, make_polynomial_env
 

@@ -1,4 +1,4 @@
-"""examples/polynomial_games.py end to end (issue: polynomial games, paper Fig. 1-2)."""
+"""examples/polynomial_games.py end to end (the polynomial games, paper Fig. 1-2)."""
 
 import importlib
 import json
@@ -109,7 +109,8 @@ def test_cfg_samples_concentrate_near_the_given_theta(figure_run):
 
 def test_library_run_game_takes_a_users_dataset():
     """The experiment is library code: ``run_game`` trains every method on the dataset it is given."""
-    from torchrl_coda.data import PolynomialDatasetConfig, make_polynomial_dataset
+    from torchrl_coda.data import PolynomialDatasetConfig
+    from torchrl_coda.envs import make_polynomial_dataset
     from torchrl_coda.envs import make_game
     from torchrl_coda.train.polynomial_games import PolynomialExperimentConfig, run_game
 

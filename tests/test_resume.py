@@ -1,4 +1,4 @@
-"""Nothing lost (issue #6): an interrupted fit saves a checkpoint and resumes bit for bit."""
+"""Nothing lost: an interrupted fit saves a checkpoint and resumes bit for bit."""
 
 import os
 import signal

@@ -1,4 +1,4 @@
-"""Staleness-aware regeneration (issue 11, part 3): CODATransform and CODACollector refresh a pool
+"""Staleness-aware regeneration: CODATransform and CODACollector refresh a pool
 whose likelihood under the current policy has fallen, keep the fixed period, and checkpoint it."""
 
 import pytest

@@ -1,4 +1,4 @@
-"""Bad inputs get errors that name the field and say what to do (issue #6, docs/bad_inputs.md).
+"""Bad inputs get errors that name the field and say what to do (docs/bad_inputs.md).
 
 Vault errors (missing field, wrong version, inconsistent lengths) are covered by
 ``tests/test_vault.py::test_errors_name_the_field``; the dataset-cache rebuild by

@@ -12,6 +12,8 @@ ts = pytest.importorskip("tensorstore")
 from torchrl_coda.data.vault import (  # noqa: E402
     EPISODE,
     NEXT_MISSING,
+    CorruptVaultError,
+    VaultNotFoundError,
     check_vault_specs,
     episode_returns,
     load_vault,
@@ -175,8 +177,31 @@ def test_errors_name_the_field(tmp_path):
     with pytest.raises(ValueError, match="'rewards'.*inconsistent lengths"):
         read_vault(tmp_path, "B")
 
-    with pytest.raises(ValueError, match="metadata.json"):
+    with pytest.raises(ValueError, match=rf"no dataset 'does-not-exist' in {tmp_path.name}; available: B$"):
         read_vault(tmp_path, "does-not-exist")
+    (tmp_path / "C").mkdir()  # a uid folder without its metadata (an incomplete copy)
+    with pytest.raises(VaultNotFoundError, match="dataset 'C' .*'metadata.json' not found.*available: B$"):
+        read_vault(tmp_path, "C")
+    with pytest.raises(FileNotFoundError, match="vault '.*absent.vlt' not found"):
+        read_vault(tmp_path / "absent.vlt", "B")
+
+
+def test_truncated_file_names_vault_uid_and_field(tmp_path):
+    """A vault copied only in part: the read error says which vault, uid and field, and what to do."""
+    uid_dir = write_vault(tmp_path / "toy.vlt", "X", _leaves())
+    chunk = max((uid_dir / "d").iterdir(), key=lambda p: p.stat().st_size)  # a tensorstore data file
+    with open(chunk, "r+b") as handle:
+        handle.truncate(chunk.stat().st_size // 2)
+    with pytest.raises(CorruptVaultError) as info:
+        read_vault(tmp_path / "toy.vlt", "X")
+    err = info.value
+    assert (Path(err.vault), err.uid) == (tmp_path / "toy.vlt", "X") and err.field in _leaves()
+    message = str(err)
+    assert f"vault '{tmp_path / 'toy.vlt'}', uid 'X': field '{err.field}' cannot be read" in message
+    assert "re-copy the vault folder" in message and "regenerate" in message
+    assert "\n" not in message and "tensorstore_spec" not in message
+    with pytest.raises(CorruptVaultError, match="uid 'X'"):
+        load_vault(tmp_path / "toy.vlt", "X")
 
 
 @pytest.mark.skipif(not SHARED.is_dir(), reason="../shared/datasets not available")

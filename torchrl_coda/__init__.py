@@ -13,7 +13,8 @@ __version__ = "0.1.0.dev0"
 from torchrl_coda.collectors.coda import CODACollector, CODACollectorConfig  # noqa: E402
 from torchrl_coda.data.normalization import CDFNormalizer  # noqa: E402
 from torchrl_coda.data.trajectories import TrajectoryLayout  # noqa: E402
-from torchrl_coda.diffusion.guidance import CFGDenoiser, PolicyGuidance, guidance_schedule  # noqa: E402
+from torchrl_coda.diffusion.cfg import CFGDenoiser  # noqa: E402
+from torchrl_coda.diffusion.guidance import PolicyGuidance, guidance_schedule  # noqa: E402
 from torchrl_coda.diffusion.model import DiffusionConfig, TrajectoryDiffusion  # noqa: E402
 from torchrl_coda.replay.synthetic import SyntheticConfig, SyntheticSource  # noqa: E402
 from torchrl_coda.replay.transforms import CODATransform  # noqa: E402

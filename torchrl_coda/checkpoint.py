@@ -1,7 +1,7 @@
 """Checkpoint files: atomic writes, checked loads, and signals deferred to a safe point.
 
 Used by :class:`~torchrl_coda.diffusion.model.TrajectoryDiffusion` and the dataset generator
-(:mod:`torchrl_coda.data.collect`) so that an interrupted run never leaves a half-written file.
+(:mod:`torchrl_coda.train.collect`) so that an interrupted run never leaves a half-written file.
 """
 
 from __future__ import annotations

@@ -62,13 +62,14 @@ import math
 import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
 from torchrl.collectors import BaseCollector
 
+from torchrl_coda.collectors.coda_config import CODACollectorConfig
+from torchrl_coda.collectors.synthetic_set import empty_synthetic_set, offline_template, synthetic_fraction
 from torchrl_coda.diffusion.guidance import PolicyGuidance
 from torchrl_coda.diffusion.model import TrajectoryDiffusion
 from torchrl_coda.replay.adaptive_scale import AdaptiveScale, resolve_guidance_scale
@@ -78,51 +79,6 @@ from torchrl_coda.replay.rows import conform_to, cut_after_terminal, valid_trans
 from torchrl_coda.replay.synthetic import SyntheticConfig, SyntheticSource, policy_fingerprint
 
 TRAJ_IDS = ("collector", "traj_ids")
-
-
-@dataclass
-class CODACollectorConfig:
-    """Sizes of a :class:`CODACollector`.
-
-    Attributes:
-        frames_per_batch: requested transitions per batch; a batch has
-            ``ceil(frames_per_batch / H)`` windows of ``H`` steps.
-        total_frames: stop after this many frames (``-1``: never stop).
-        guidance_scale: lambda of :class:`PolicyGuidance` (paper: 0.6 to 1.0 on MaMuJoCo), or
-            ``"auto"`` / an :class:`~torchrl_coda.replay.adaptive_scale.AdaptiveScale`: lambda chosen
-            per batch (one generation round) from a probe of a log grid.
-        schedule: guidance schedule name (default ``"cosine"``, see ``guidance_schedule``).
-        cfg_scale: CFG weight ``w`` when a ``condition`` is used (paper: 1.0).
-        refresh_every: generate a new batch once the last one is this many iterations old
-            (default 1: every iteration; ``None``: only when stale).
-        stale_nats: also generate when the last batch's mean log-likelihood per action entry
-            under the current policy has fallen by more than this since its generation
-            (``None``: off).
-        stale_check_every: iterations between staleness checks (one actor forward each).
-        stale_probe: windows of the batch in the staleness probe.
-        accumulate: with a replay buffer, keep every batch written (``False``, the default:
-            each new batch replaces the synthetic set, paper Algorithm 2).
-    """
-
-    frames_per_batch: int
-    total_frames: int = -1
-    guidance_scale: float | str | AdaptiveScale = 1.0
-    schedule: str = "cosine"
-    cfg_scale: float = 1.0
-    refresh_every: int | None = 1
-    stale_nats: float | None = None
-    stale_check_every: int = 1
-    stale_probe: int = 64
-    accumulate: bool = False
-
-    def __post_init__(self):
-        if self.frames_per_batch < 1:
-            raise ValueError(f"frames_per_batch must be >= 1, got {self.frames_per_batch}")
-        if self.total_frames == 0 or self.total_frames < -1:
-            raise ValueError(f"total_frames must be > 0 or -1 (endless), got {self.total_frames}")
-        resolve_guidance_scale(self.guidance_scale)  # a number, "auto" or an AdaptiveScale
-        if self.refresh_every is not None and self.refresh_every < 1:
-            raise ValueError(f"refresh_every must be >= 1 or None, got {self.refresh_every}")
 
 
 class CODACollector(BaseCollector):
@@ -245,7 +201,7 @@ class CODACollector(BaseCollector):
         self.total_frames = int(total_frames)
         self.replay_buffer = replay_buffer
         if like is None and replay_buffer is not None and hasattr(replay_buffer, "offline_buffer"):
-            like = _offline_template(replay_buffer)
+            like = offline_template(replay_buffer)
         self.like = like
         self.device = torch.device(device) if device is not None else None
         self.postproc = postproc
@@ -359,29 +315,14 @@ class CODACollector(BaseCollector):
         return "restored"
 
     def _synthetic_fraction(self) -> float:
-        rb = self.replay_buffer
-        if rb is None:
-            return 1.0
-        if hasattr(rb, "offline_fraction") and hasattr(rb, "online_buffer"):
-            return 1.0 - float(rb.offline_fraction) if len(rb.online_buffer) else 0.0
-        return self._written / max(len(rb), 1)
+        return synthetic_fraction(self.replay_buffer, self._written)
 
     def _write(self, out: TensorDictBase) -> None:
         """Write a new batch to the buffer: replace the synthetic set (default) or add to it."""
-        rb = self.replay_buffer
         if not self.accumulate:
-            target = rb.online_buffer if hasattr(rb, "online_buffer") and hasattr(rb, "offline_buffer") else rb
-            held = len(target)
-            if held and self._written == 0:
-                raise ValueError(
-                    f"CODACollector: the replay buffer already holds {held} rows it did not write; each batch "
-                    "replaces the synthetic set (paper Algorithm 2) by emptying the buffer, which would delete "
-                    "them. Give an OfflineToOnlineReplayBuffer (its offline part is kept), a buffer for the "
-                    "synthetic data only, or accumulate=True to keep all batches")
-            if held:
-                target.empty()
+            empty_synthetic_set(self.replay_buffer, self._written)
             self._written = 0
-        rb.extend(out)
+        self.replay_buffer.extend(out)
         self._written += out.shape[0]
 
     def _batch(self) -> TensorDictBase:
@@ -488,14 +429,3 @@ class CODACollector(BaseCollector):
                 f"total_frames={total}, frames={self._frames}, guidance={self.source.guidance!r}, "
                 f"conditional={self.source.condition is not None}, "
                 f"replay_buffer={type(self.replay_buffer).__name__ if self.replay_buffer is not None else None})")
-
-
-def _offline_template(replay_buffer) -> TensorDictBase:
-    """One sample of an ``OfflineToOnlineReplayBuffer``'s offline part (the keys to match)."""
-    try:
-        return replay_buffer.offline_buffer.sample(1)
-    except Exception as err:  # noqa: BLE001 - any sampler may refuse a batch of one
-        raise ValueError(
-            "could not draw a template sample from the offline buffer to match its keys; "
-            "pass like=<one offline batch> to CODACollector"
-        ) from err

@@ -2,7 +2,6 @@
 
 from torchrl_coda.data.polynomial import (  # noqa: E402
     PolynomialDatasetConfig,
-    make_polynomial_dataset,
     sample_behaviour_actions,
     transitions_from_actions,
     uniform_batch_sampler,
@@ -10,7 +9,10 @@ from torchrl_coda.data.polynomial import (  # noqa: E402
 from torchrl_coda.data.vault import (  # noqa: E402
     EPISODE,
     NEXT_MISSING,
+    CorruptVaultError,
+    VaultError,
     VaultFields,
+    VaultNotFoundError,
     check_vault_specs,
     episode_returns,
     list_vault_uids,
@@ -25,6 +27,9 @@ from torchrl_coda.data.datasets import VaultDataset, VaultDatasetConfig  # noqa:
 __all__ = [
     "EPISODE",
     "NEXT_MISSING",
+    "CorruptVaultError",
+    "VaultError",
+    "VaultNotFoundError",
     "PolynomialDatasetConfig",
     "VaultDataset",
     "VaultDatasetConfig",
@@ -33,7 +38,7 @@ __all__ = [
     "episode_returns",
     "list_vault_uids",
     "load_vault",
-    "make_polynomial_dataset",
+    "make_polynomial_dataset",  # moved to torchrl_coda.envs; re-exported below for one release
     "read_vault",
     "sample_behaviour_actions",
     "transitions_from_actions",
@@ -42,3 +47,17 @@ __all__ = [
     "vault_to_transitions",
     "write_vault",
 ]
+
+
+def __getattr__(name):
+    # make_polynomial_dataset needs the game (an env concept) and moved to torchrl_coda.envs; this lazy
+    # re-export keeps ``from torchrl_coda.data import make_polynomial_dataset`` working for one release
+    if name == "make_polynomial_dataset":
+        import warnings
+
+        from torchrl_coda.envs.polynomial import make_polynomial_dataset
+
+        warnings.warn("torchrl_coda.data.make_polynomial_dataset moved to torchrl_coda.envs.make_polynomial_dataset; "
+                      "the old name goes in the next release", DeprecationWarning, stacklevel=2)
+        return make_polynomial_dataset
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -34,7 +34,8 @@ from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.data.replay_buffers.storages import TensorStorage
 from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter, Writer
 
-from torchrl_coda.data.vault import EPISODE, METADATA_FILE, VaultFields, load_vault
+from torchrl_coda.data.vault import EPISODE, load_vault
+from torchrl_coda.data.vault_format import METADATA_FILE, VaultFields, vault_uid_dir
 
 try:
     import fcntl
@@ -85,6 +86,11 @@ class VaultDataset(BaseDatasetExperienceReplay):
         transform: a TorchRL transform applied to samples.
         rebuild: ``True`` forces a fresh conversion of the cache.
         **kwargs: forwarded to ``TensorDictReplayBuffer`` (``prefetch``, ``pin_memory``, ...).
+
+    Raises:
+        VaultError: when the cache is (re)built from a vault that is absent, has no dataset ``uid`` (the
+            message lists the ones it has) or has files that cannot be read (the message names the vault,
+            uid and field); see :mod:`torchrl_coda.data.vault_format`.
 
     Examples:
         >>> data = VaultDataset("../shared/datasets/mamujoco/2halfcheetah.vlt", "Replay", batch_size=256)
@@ -190,6 +196,7 @@ class VaultDataset(BaseDatasetExperienceReplay):
         # (a stale one, or ``rebuild=True``'s) is replaced. Once opened, a copy's memory maps stay
         # valid even if a later rebuild replaces and deletes its files (POSIX).
         before = _folder_identity(self.data_path)
+        vault_uid_dir(self.vault_dir, self.uid)  # an absent dataset: the error lists the vault's datasets
         td = load_vault(self.uid_dir, None, fields=self.fields, env=env)
         self.data_path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.data_path.with_name(f".{self.data_path.name}.tmp-{os.getpid()}")
@@ -225,12 +232,15 @@ class VaultDataset(BaseDatasetExperienceReplay):
 
 
 def open_vault(vault: str | os.PathLike, uid: str, batch_size: int = 1, slice_len: int | None = None) -> "VaultDataset":
-    """``VaultDataset(vault, uid, ...)`` with a clear error when the vault folder is not there."""
-    if not Path(vault).exists():
-        raise FileNotFoundError(
-            f"vault {os.fspath(vault)!r} not found: pass --vault <dir>.vlt (OG-MARL / flashbax Vault v1.2), e.g. "
-            "../shared/datasets/mamujoco/2halfcheetah.vlt"
-        )
+    """``VaultDataset(vault, uid, ...)``, after checking that the vault and its dataset ``uid`` are there.
+
+    Raises:
+        VaultNotFoundError: (a ``FileNotFoundError`` and a ``ValueError``) the vault folder is absent, or it
+            has no dataset ``uid``; the message lists the ones it has (``no dataset 'Expert' in
+            2halfcheetah.vlt; available: Good, Medium, Poor, Replay``).
+        CorruptVaultError: the dataset's files cannot be read (the message names vault, uid and field).
+    """
+    vault_uid_dir(vault, uid)
     return VaultDataset(vault, uid, batch_size=batch_size, slice_len=slice_len)
 
 

@@ -130,27 +130,6 @@ def transitions_from_actions(
     return td
 
 
-def make_polynomial_dataset(
-    game="twin_peaks",
-    config: PolynomialDatasetConfig = PolynomialDatasetConfig(),
-    generator: torch.Generator | None = None,
-) -> TensorDict:
-    """An offline dataset of a polynomial game.
-
-    Args:
-        game: anything :func:`torchrl_coda.envs.polynomial.make_game` accepts.
-        config: behaviour distribution and size.
-        generator: RNG (same seed ⇒ same dataset).
-
-    Returns:
-        Transition TensorDict ``[config.size]`` (see :func:`transitions_from_actions`).
-    """
-    from torchrl_coda.envs.polynomial import make_game
-
-    g = make_game(game)
-    return transitions_from_actions(sample_behaviour_actions(config, generator=generator), g.reward)
-
-
 def uniform_batch_sampler(data: TensorDictBase) -> Callable[[int, torch.Generator | None], TensorDictBase]:
     """A ``data_source(batch_size, generator)`` drawing batches uniformly with replacement from ``data``.
 

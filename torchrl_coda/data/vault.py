@@ -1,18 +1,9 @@
-"""Reader and writer of flashbax Vault v1.2 directories (OG-MARL datasets), without JAX.
+"""Vault leaves <-> TorchRL transitions: ``vault_to_transitions`` / ``transitions_to_leaves``, ``load_vault``
+(read + convert), ``check_vault_specs`` and ``episode_returns``.
 
-On-disk format (``shared/datasets/README.md``)::
-
-    <vault_dir>/<uid>/metadata.json      {"version": 1.2, "structure_shape": {...}, "structure_dtype": {...}}
-    <vault_dir>/<uid>/manifest.ocdbt, d/  one OCDBT key-value store holding one zarr (v2) array per leaf:
-        "observations."   (B, T, N, O)  float32      per-agent observation o_t
-        "actions."        (B, T, N, A)  float32      executed action a_t
-        "rewards."        (B, T, N)     float32      team reward r_t copied per agent
-        "terminals."      (B, T, N)     bool         step t ended the episode (terminal state)
-        "truncations."    (B, T, N)     bool         step t ended the episode (time limit)
-        "infos.state."    (B, T, S)     float32      global state s_t
-        "vault_index"     (1,)          int32        number of valid time steps T
-
-The time axis is declared with length 10**13; only ``[:vault_index]`` is ever read.
+The on-disk format (tensorstore arrays, ``metadata.json``, ``read_vault`` / ``write_vault`` and the
+:class:`~torchrl_coda.data.vault_format.VaultError` family) is :mod:`torchrl_coda.data.vault_format`'s;
+its names are re-exported here, so ``from torchrl_coda.data.vault import read_vault`` keeps working.
 
 Conversion to TorchRL transitions (DESIGN §3), one row per stored step, batch ``[B*T]``::
 
@@ -40,26 +31,52 @@ an episode also ends at the last stored row of each batch row (flagged or not).
 
 from __future__ import annotations
 
-import json
+# json, shutil, dataclass, Path, Any: unused here since the split, kept importable from this module
+import json  # noqa: F401
 import os
-import shutil
+import shutil  # noqa: F401
 from collections.abc import Mapping
-from dataclasses import dataclass
-from pathlib import Path
-from typing import Any
+from dataclasses import dataclass  # noqa: F401
+from pathlib import Path  # noqa: F401
+from typing import Any  # noqa: F401
 
 import numpy as np
 import torch
 from tensordict import TensorDict
 
 from torchrl_coda.data.keys import GROUP, STATE
+from torchrl_coda.data.vault_format import (  # noqa: F401 (re-exported: the on-disk format)
+    COMPRESSION_DEFAULT,
+    INDEX_KEY,
+    METADATA_FILE,
+    TIME_AXIS_MAX_LENGTH,
+    VAULT_VERSION,
+    CorruptVaultError,
+    VaultError,
+    VaultFields,
+    VaultNotFoundError,
+    _flatten,
+    _nest,
+    _read_metadata,
+    _spec,
+    _tensorstore,
+    _uid_dir,
+    list_vault_uids,
+    read_vault,
+    vault_uid_dir,
+    write_vault,
+)
 
 __all__ = [
     "VaultFields",
+    "VaultError",
+    "VaultNotFoundError",
+    "CorruptVaultError",
     "VAULT_VERSION",
     "EPISODE",
     "NEXT_MISSING",
     "list_vault_uids",
+    "vault_uid_dir",
     "read_vault",
     "write_vault",
     "vault_to_transitions",
@@ -69,163 +86,8 @@ __all__ = [
     "episode_returns",
 ]
 
-VAULT_VERSION = 1.2
-TIME_AXIS_MAX_LENGTH = int(10e12)  # flashbax's declared time-axis length
-METADATA_FILE = "metadata.json"
-INDEX_KEY = "vault_index"
 EPISODE = "episode"
 NEXT_MISSING = "next_missing"
-COMPRESSION_DEFAULT = {"id": "gzip", "level": 5}
-
-
-@dataclass(frozen=True)
-class VaultFields:
-    """Dotted leaf names of the experience tree (OG-MARL's names by default).
-
-    Args:
-        observations: per-agent observations ``(B, T, N, O)``.
-        actions: per-agent actions ``(B, T, N, A)``.
-        rewards: rewards ``(B, T, N)`` (or ``(B, T)``, then copied per agent).
-        terminals: terminal flags ``(B, T, N)`` (or ``(B, T)``).
-        truncations: truncation flags ``(B, T, N)`` (or ``(B, T)``).
-        state: global state ``(B, T, S)``; ``None`` if the vault has no state.
-    """
-
-    observations: str = "observations"
-    actions: str = "actions"
-    rewards: str = "rewards"
-    terminals: str = "terminals"
-    truncations: str = "truncations"
-    state: str | None = "infos.state"
-
-    def required(self) -> list[str]:
-        names = [self.observations, self.actions, self.rewards, self.terminals, self.truncations]
-        return names + ([self.state] if self.state is not None else [])
-
-
-def _tensorstore():
-    try:
-        import tensorstore as ts
-    except ImportError as err:  # pragma: no cover - depends on the install
-        raise ImportError(
-            "Reading/writing vaults needs tensorstore: pip install 'torchrl_coda[vault]' "
-            "(or pip install tensorstore)."
-        ) from err
-    return ts
-
-
-def _spec(uid_dir: Path, key: str) -> dict:
-    base = "file://" + str(Path(uid_dir).resolve())
-    return {"driver": "zarr", "kvstore": {"driver": "ocdbt", "base": base, "path": key}}
-
-
-def _uid_dir(vault_dir: str | os.PathLike, uid: str | None) -> Path:
-    path = Path(vault_dir) if uid is None else Path(vault_dir) / uid
-    if not (path / METADATA_FILE).is_file():
-        raise ValueError(f"{path} is not a vault: '{METADATA_FILE}' not found")
-    return path
-
-
-def list_vault_uids(vault_dir: str | os.PathLike) -> list[str]:
-    """Names of the uid sub-folders (those with a ``metadata.json``) of a vault, sorted."""
-    return sorted(p.name for p in Path(vault_dir).iterdir() if (p / METADATA_FILE).is_file())
-
-
-def _flatten(tree: Mapping, prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, value in tree.items():
-        if isinstance(value, Mapping):
-            out.update(_flatten(value, prefix + key + "."))
-        else:
-            out[prefix + key] = value
-    return out
-
-
-def _nest(flat: Mapping[str, Any]) -> dict:
-    tree: dict = {}
-    for name, value in flat.items():
-        node = tree
-        *parents, leaf = name.split(".")
-        for p in parents:
-            node = node.setdefault(p, {})
-        node[leaf] = value
-    return tree
-
-
-def _read_metadata(uid_dir: Path) -> dict:
-    meta = json.loads((uid_dir / METADATA_FILE).read_text())
-    for key in ("version", "structure_shape", "structure_dtype"):
-        if key not in meta:
-            raise ValueError(f"{uid_dir / METADATA_FILE}: missing field '{key}'")
-    try:
-        major = int(float(meta["version"]))
-    except (TypeError, ValueError):
-        major = None
-    if major != int(VAULT_VERSION):
-        raise ValueError(
-            f"{uid_dir / METADATA_FILE}: field 'version' is {meta['version']!r}, expected a 1.x "
-            f"flashbax vault (written as {VAULT_VERSION})"
-        )
-    return meta
-
-
-def read_vault(
-    vault_dir: str | os.PathLike,
-    uid: str | None = None,
-    *,
-    fields: VaultFields | None = None,
-) -> dict[str, np.ndarray]:
-    """Reads every leaf of a vault, up to ``vault_index``.
-
-    Args:
-        vault_dir: the vault folder (``.../2halfcheetah.vlt``), or the uid folder itself if ``uid`` is
-            ``None``.
-        uid: the vault uid (e.g. ``"Replay"``).
-        fields: leaf names that must be present (default ``VaultFields()``).
-
-    Returns:
-        ``{dotted leaf name: array (B, T, ...)}`` with ``T = vault_index``, in the stored dtypes.
-
-    Raises:
-        ValueError: not a vault, wrong ``version``, a required field missing, or a leaf whose shape or
-            length disagrees with the metadata / ``vault_index`` (the message names the field).
-    """
-    ts = _tensorstore()
-    fields = fields or VaultFields()
-    uid_dir = _uid_dir(vault_dir, uid)
-    meta = _read_metadata(uid_dir)
-    shapes = _flatten(meta["structure_shape"])
-    for name in fields.required():
-        if name not in shapes:
-            raise ValueError(f"vault {uid_dir}: missing field '{name}' in {METADATA_FILE}")
-
-    def open_leaf(key: str, name: str):
-        try:
-            return ts.open(_spec(uid_dir, key), open=True, read=True).result()
-        except ValueError as err:
-            raise ValueError(f"vault {uid_dir}: cannot open field '{name}' ({err})") from err
-
-    n = int(open_leaf(INDEX_KEY, INDEX_KEY).read().result()[0])
-    leaves: dict[str, np.ndarray] = {}
-    batch = None
-    for name, shape_str in shapes.items():
-        store = open_leaf(name + ".", name)
-        declared = tuple(int(s) for s in shape_str.strip("()").split(",") if s.strip())
-        if store.rank < 2 or tuple(store.shape[2:]) != declared[2:] or store.shape[0] != declared[0]:
-            raise ValueError(
-                f"vault {uid_dir}: field '{name}' has shape {tuple(store.shape)}, metadata declares "
-                f"{declared} (batch and feature dims must match)"
-            )
-        if store.shape[1] < n:
-            raise ValueError(
-                f"vault {uid_dir}: field '{name}' has {store.shape[1]} time steps, fewer than "
-                f"vault_index = {n} (inconsistent lengths)"
-            )
-        if batch is not None and store.shape[0] != batch:
-            raise ValueError(f"vault {uid_dir}: field '{name}' has batch {store.shape[0]}, others {batch}")
-        batch = store.shape[0]
-        leaves[name] = np.asarray(store[:, :n].read().result())
-    return leaves
 
 
 def _per_agent(arr: np.ndarray, name: str, n_agents: int) -> np.ndarray:
@@ -346,83 +208,6 @@ def transitions_to_leaves(td: TensorDict, *, fields: VaultFields | None = None) 
     if fields.state is not None:
         leaves[fields.state] = np_(STATE, np.float32)
     return leaves
-
-
-def write_vault(
-    vault_dir: str | os.PathLike,
-    uid: str,
-    leaves: Mapping[str, np.ndarray],
-    *,
-    fields: VaultFields | None = None,
-    compression: dict | None = None,
-    overwrite: bool = False,
-) -> Path:
-    """Writes leaves as a flashbax Vault v1.2 (readable by flashbax / OG-MARL and by ``read_vault``).
-
-    Each leaf becomes a zarr v2 array (gzip level 5 by default) over one OCDBT store, with the time axis
-    declared as flashbax does (10**13) and filled to ``T``; ``vault_index`` is an int32 ``(1,)`` array;
-    ``metadata.json`` holds ``version`` 1.2 and ``structure_shape`` / ``structure_dtype``. The vault is
-    written to a temporary sibling folder and moved into place with ``os.replace``.
-
-    Args:
-        vault_dir: the vault folder (created if needed).
-        uid: the vault uid (sub-folder name).
-        leaves: ``{dotted leaf name: array (B, T, ...)}``, all with the same ``B`` and ``T``.
-        fields: leaf names that must be present.
-        compression: zarr compressor (default ``{"id": "gzip", "level": 5}``).
-        overwrite: replace an existing ``<vault_dir>/<uid>``.
-
-    Returns:
-        The uid folder.
-
-    Raises:
-        ValueError: a required field is missing, or fields disagree in batch/length (named).
-        FileExistsError: the uid folder exists and ``overwrite`` is ``False``.
-    """
-    ts = _tensorstore()
-    fields = fields or VaultFields()
-    arrays = {name: np.ascontiguousarray(np.asarray(a)) for name, a in leaves.items()}
-    for name in fields.required():
-        if name not in arrays:
-            raise ValueError(f"missing field '{name}'")
-    ref_name = fields.observations
-    b, t = arrays[ref_name].shape[:2]
-    for name, arr in arrays.items():
-        if arr.ndim < 2 or arr.shape[:2] != (b, t):
-            raise ValueError(
-                f"field '{name}' has leading shape {arr.shape[:2]}, but '{ref_name}' has {(b, t)} "
-                "(inconsistent lengths)"
-            )
-    final = Path(vault_dir) / uid
-    if final.exists() and not overwrite:
-        raise FileExistsError(f"{final} exists (pass overwrite=True)")
-    tmp = Path(vault_dir) / f".{uid}.tmp-{os.getpid()}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    tmp.mkdir(parents=True)
-
-    meta = {
-        "version": VAULT_VERSION,
-        "structure_shape": _nest({k: str(tuple(int(s) for s in a.shape)) for k, a in arrays.items()}),
-        "structure_dtype": _nest({k: np.dtype(a.dtype).name for k, a in arrays.items()}),
-    }
-    (tmp / METADATA_FILE).write_text(json.dumps(meta))
-    futures = []
-    for name, arr in arrays.items():
-        spec = _spec(tmp, name + ".")
-        spec["metadata"] = {"compressor": dict(compression or COMPRESSION_DEFAULT)}
-        store = ts.open(
-            spec, create=True, shape=(b, TIME_AXIS_MAX_LENGTH, *arr.shape[2:]), dtype=np.dtype(arr.dtype).name
-        ).result()
-        futures.append(store[:, :t].write(arr))
-    index = ts.open(_spec(tmp, INDEX_KEY), create=True, shape=(1,), dtype="int32").result()
-    futures.append(index.write(np.asarray([t], dtype=np.int32)))
-    for f in futures:
-        f.result()
-    if final.exists():
-        shutil.rmtree(final)
-    os.replace(tmp, final)
-    return final
 
 
 def load_vault(

@@ -20,7 +20,7 @@ Fitting (:func:`fit_distributed`, or ``TrajectoryDiffusion.fit(distributed=...)`
 batch of ``B = config.batch_size`` windows is the concatenation, in shard order, of ``S`` shards
 of ``b = B / S`` windows; shard ``s`` draws its windows, its noise levels, its noise (and, for a
 CFG model, its condition and dropout mask) from its own stream, exactly as a single-process step
-draws its batch (:meth:`TrajectoryDiffusion._draw_batch` then :func:`edm_loss`). The loss of the
+draws its batch (:func:`~torchrl_coda.diffusion.fitting.draw_batch` then :func:`edm_loss`). The loss of the
 step is the mean over the global batch,
 
     L = (1 / B) sum_{i < B} l_i = (1 / S) sum_s L_s,      L_s = (1 / b) sum_{i in shard s} l_i,
@@ -76,6 +76,7 @@ from tensordict import TensorDict
 from tqdm.auto import tqdm
 
 from torchrl_coda.checkpoint import atomic_save, install_deferring_handlers, load_checkpoint
+from torchrl_coda.diffusion.fitting import apply_gradients, draw_batch, fit_arguments, require_model_checkpoint
 from torchrl_coda.diffusion.loss import edm_loss
 from torchrl_coda.diffusion.precision import network_autocast
 from torchrl_coda.diffusion.process_group import (  # noqa: F401 - re-exported: part of this module's API
@@ -263,7 +264,6 @@ def fit_distributed(
             multiple of ``num_shards``, ranks at different steps, a checkpoint of another
             shard count, or the errors of :meth:`TrajectoryDiffusion.fit`.
     """
-    from torchrl_coda.diffusion.model import _require_model_checkpoint
 
     config = config or DistributedConfig()
     rank, size, num_shards, mine = local_shards(config.num_shards, group)
@@ -274,7 +274,7 @@ def fit_distributed(
     gens = _streams(model, config, num_shards, mine)
     if resume_from is not None:
         state = load_checkpoint(resume_from, map_location=model.device)
-        _require_model_checkpoint(state, resume_from)
+        require_model_checkpoint(state, resume_from)
         shards = state.get("shards")
         if shards is None or int(shards["num_shards"]) != num_shards:
             found = None if shards is None else shards["num_shards"]
@@ -289,7 +289,7 @@ def fit_distributed(
                                       str(config.generator_device), gens)
     else:
         state = None
-    steps = model._fit_arguments(data, steps, condition, checkpoint_every, state, resume_from)
+    steps = fit_arguments(model, data, steps, condition, checkpoint_every, state, resume_from)
     if process_group_initialized():
         _sync_start(model, config, group)
 
@@ -316,7 +316,7 @@ def fit_distributed(
 
     def shard_loss(j: int, forward=forward) -> torch.Tensor:
         """Shard ``j``'s loss ``L_j``: its windows, noise levels and noise from its own stream."""
-        x, cond, mask = model._draw_batch(condition, gens[j], b)
+        x, cond, mask = draw_batch(model, condition, gens[j], b)
         with network_autocast(model.config.autocast, model.device):  # (thread-local: entered here)
             return edm_loss(forward, x, model.config.loss, cond=cond, cond_mask=mask, generator=gens[j])
 
@@ -351,12 +351,7 @@ def fit_distributed(
                         loss = shard_loss(j)
                         (loss / k if k > 1 else loss).backward()
                     local += float(loss.detach())
-            if model.config.grad_clip is not None:
-                torch.nn.utils.clip_grad_norm_(model.denoiser.parameters(), model.config.grad_clip)
-            model.set_learning_rate()
-            model.optimizer.step()
-            model.ema.update_parameters(model.denoiser)
-            model.step += 1
+            apply_gradients(model)  # the same averaged gradient on every rank: the weights stay equal
             total, flag = all_reduce_floats([local, float(bool(pending))], dist.ReduceOp.SUM, model.device, group)
             value = total / num_shards
             losses.append(value)

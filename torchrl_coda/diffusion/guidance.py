@@ -1,7 +1,8 @@
-"""Guidance: CODA policy guidance (paper Algorithm 1) and classifier-free guidance.
+"""CODA policy guidance (paper Algorithm 1), and the on-policy likelihood of a pool it scores.
 
-Both are wrappers: :class:`PolicyGuidance` becomes a sampler *step hook* (see
-:func:`torchrl_coda.diffusion.sampler.heun_sampler`), :class:`CFGDenoiser` wraps the denoiser.
+:class:`PolicyGuidance` becomes a sampler *step hook* (see
+:func:`torchrl_coda.diffusion.sampler.heun_sampler`); classifier-free guidance, the other method,
+wraps the denoiser instead (:class:`~torchrl_coda.diffusion.cfg.CFGDenoiser`, re-exported here).
 Neither touches the sampler's random stream, so scale 0 reproduces unguided sampling bit for bit.
 
 Where the policy score is taken (paper Algorithm 1 and eq. "coda_guided_score"). The paper's
@@ -49,6 +50,7 @@ from torchrl.modules import set_recurrent_mode
 
 from torchrl_coda.data.normalization import CDFNormalizer
 from torchrl_coda.data.trajectories import MASK, TrajectoryLayout
+from torchrl_coda.diffusion.cfg import CFGDenoiser  # noqa: F401 - re-exported (it lived here)
 
 
 class GuidanceWarning(RuntimeWarning):
@@ -418,31 +420,3 @@ def _finite_or_reported(g: torch.Tensor, step: int, num_steps: int) -> torch.Ten
         stacklevel=3,
     )
     return torch.where(bad.view(-1, *([1] * (g.ndim - 1))), torch.zeros_like(g), g)
-
-
-class CFGDenoiser:
-    """Classifier-free guidance ``D~(x; sigma, y) = (1 + w) D(x; sigma, y) - w D(x; sigma)``.
-
-    Args:
-        denoiser: an :class:`EDMPrecond` trained with condition dropout.
-        cond: the condition ``y`` ``[B, Y]`` (one row per sample).
-        scale: w >= 0 (paper: 1.0); ``w = 0`` is the plain conditional model.
-    """
-
-    def __init__(self, denoiser, cond: torch.Tensor, scale: float = 1.0):
-        scale = float(scale)
-        if not math.isfinite(scale) or scale < 0:
-            raise ValueError(f"CFG scale must be finite and >= 0, got {scale}")
-        self.denoiser, self.cond, self.scale = denoiser, cond, scale
-
-    def __call__(self, x: torch.Tensor, sigma: torch.Tensor) -> torch.Tensor:
-        if self.scale == 0.0:
-            return self.denoiser(x, sigma, self.cond)
-        b = x.shape[0]
-        mask = torch.ones(2 * b, dtype=torch.bool, device=x.device)
-        mask[b:] = False
-        both = self.denoiser(
-            torch.cat([x, x]), torch.cat([sigma, sigma]), torch.cat([self.cond, self.cond]), mask
-        )
-        cond, uncond = both[:b], both[b:]
-        return (1 + self.scale) * cond - self.scale * uncond

@@ -3,7 +3,9 @@
 It holds the channel layout, the CDF normaliser, the EDM-preconditioned temporal U-Net (and its
 EMA), the optimiser and the config; it fits on offline transitions, samples ``[n, H]``
 TensorDicts in TorchRL's transition layout (optionally policy-guided or CFG-conditioned) and
-saves/loads as one file.
+saves/loads as one file. The fit loop is in :mod:`~torchrl_coda.diffusion.fitting` (one process) and
+:mod:`~torchrl_coda.diffusion.distributed` (data-parallel); the data checks and window starts in
+:mod:`~torchrl_coda.diffusion.fit_data`.
 """
 
 from __future__ import annotations
@@ -12,70 +14,42 @@ import dataclasses
 import math
 import os
 import logging
-import signal
 import time
 from typing import Callable
 
 import torch
-from tensordict import TensorDict, TensorDictBase
-from tqdm.auto import tqdm
+from tensordict import TensorDict
 
 from torchrl_coda.data.keys import TransitionKeys
 from torchrl_coda.data.normalization import make_normalizer
-from torchrl_coda.data.trajectories import (
-    TrajectoryLayout,
-    episode_ends,
-    gather_windows,
-    window_starts,
-)
+from torchrl_coda.data.trajectories import TrajectoryLayout
 from torchrl_coda.diffusion.config import DiffusionConfig
+from torchrl_coda.diffusion.distributed import fit_distributed
 from torchrl_coda.diffusion.ema import make_ema
-from torchrl_coda.diffusion.guidance import CFGDenoiser, PolicyGuidance
-from torchrl_coda.diffusion.loss import edm_loss
-from torchrl_coda.diffusion.precision import AutocastDenoiser, network_autocast
+from torchrl_coda.diffusion.fit_data import channel_windows, flat_transitions
+from torchrl_coda.diffusion.fitting import (
+    CHECKPOINT_FORMAT,
+    Condition,
+    fit_local,
+    learning_rate,
+    require_model_checkpoint,
+    restore_generator,
+)
+from torchrl_coda.diffusion.cfg import CFGDenoiser
+from torchrl_coda.diffusion.guidance import PolicyGuidance
+from torchrl_coda.diffusion.precision import AutocastDenoiser
 from torchrl_coda.diffusion.precond import EDMPrecond
 from torchrl_coda.diffusion.sampler import heun_sampler
 from torchrl_coda.diffusion.schedule import karras_sigmas
 from torchrl_coda.diffusion.traced import sampling_denoiser
 from torchrl_coda.diffusion.unet1d import TemporalUNet1D
-from torchrl_coda.checkpoint import atomic_save, install_deferring_handlers, load_checkpoint
-from torchrl_coda.utils import rand, randint, randn, resolve_device
+from torchrl_coda.checkpoint import atomic_save, load_checkpoint
+from torchrl_coda.utils import randn, resolve_device
 
 LOGGER = logging.getLogger("torchrl_coda")
 
-Condition = Callable[[TensorDictBase, torch.Generator | None], torch.Tensor]
-CHECKPOINT_FORMAT = 2  # 2 adds the training generator's state and the fit target (1 still loads)
-DEFAULT_FIT_STEPS = 10_000
 # config entries that fix the weights' shapes: a checkpoint must agree on them to be loaded
 ARCHITECTURE_KEYS = ("horizon", "unet", "cond_dim", "num_knots", "normalizer")
-
-
-def _flat_transitions(data) -> TensorDictBase:
-    """Offline data as a flat ``[T]`` TensorDict: accepts TensorDicts and TorchRL replay buffers."""
-    if hasattr(data, "storage") and hasattr(data, "sample"):  # a TorchRL ReplayBuffer / dataset
-        n = len(data)
-        if n == 0:
-            raise ValueError("the dataset is empty: the replay buffer holds no transitions; extend() it first")
-        data = data.storage.get(torch.arange(n)) if hasattr(data.storage, "get") else data[:n]
-    if not isinstance(data, TensorDictBase):
-        raise TypeError(f"expected a TensorDict or a TorchRL replay buffer, got {type(data).__name__}")
-    return data
-
-
-def _validate_values(td: TensorDictBase, layout: TrajectoryLayout) -> None:
-    k = layout.keys
-    for key in [k.observation, k.action, k.reward] + ([k.state] if layout.state_dim else []):
-        v = td.get(key)
-        if v.is_floating_point() and not torch.isfinite(v).all():
-            n_bad = int((~torch.isfinite(v)).sum())
-            raise ValueError(f"field {key!r} has {n_bad} NaN/inf values; clean the dataset first")
-    act = td.get(k.action)
-    lo, hi = float(act.min()), float(act.max())
-    if lo < layout.action_low or hi > layout.action_high:
-        raise ValueError(
-            f"field {k.action!r} has values in [{lo:.4g}, {hi:.4g}], outside the action bounds "
-            f"[{layout.action_low}, {layout.action_high}]; clip the data or pass the right bounds"
-        )
 
 
 class TrajectoryDiffusion(torch.nn.Module):
@@ -141,7 +115,7 @@ class TrajectoryDiffusion(torch.nn.Module):
                 (:class:`~torchrl_coda.data.trajectories.TrajectoryLayout`); it must hold for ``data``.
             **bounds: ``action_low`` / ``action_high`` (default ``[-1, 1]``).
         """
-        td = _flat_transitions(data)
+        td = flat_transitions(data)
         if td.batch_size.numel() == 0:
             raise ValueError("the dataset is empty (no transitions); pass a non-empty dataset")
         flat = td.reshape(-1) if td.batch_dims == 2 else td
@@ -174,39 +148,8 @@ class TrajectoryDiffusion(torch.nn.Module):
         Raises:
             ValueError / KeyError naming the field for bad data (docs/bad_inputs.md).
         """
-        td = _flat_transitions(data)
         h = self.config.horizon
-        if td.batch_size.numel() == 0:
-            raise ValueError("the dataset is empty (no transitions); pass a non-empty dataset")
-        if td.batch_dims not in (1, 2):
-            raise ValueError(
-                f"data must have batch [T] (transitions) or [B, H] (windows), got "
-                f"{list(td.batch_size)}; reshape(-1) flat transitions first"
-            )
-        self.layout.check(td)
-        _validate_values(td, self.layout)
-        if td.batch_dims == 2:
-            if td.shape[1] != h:
-                raise ValueError(
-                    f"windowed data have H = {td.shape[1]}, the model has horizon {h}; pass "
-                    f"windows of length {h} or flat [T] transitions"
-                )
-            flat = self.layout.to_channels(td).transpose(1, 2).reshape(-1, self.layout.num_channels)
-            starts = torch.arange(td.shape[0]) * h
-        else:
-            ends = episode_ends(td)
-            if not bool(ends.any()) and h > 1:
-                raise ValueError(
-                    "the dataset has no episode ends (('next','done') is never True): mark "
-                    "episode ends or give an 'episode' id key"
-                )
-            flat = self.layout.to_channels(td)
-            starts = window_starts(ends, h)
-            if starts.numel() == 0:
-                raise ValueError(
-                    f"horizon H = {h} is longer than every episode in the dataset; use a "
-                    "smaller horizon"
-                )
+        flat, starts = channel_windows(data, self.layout, h)
         flat = flat.to(self.device)
         t0 = time.perf_counter()
         LOGGER.info("prepare_data: %d transitions x %d channels -> %d windows of H = %d; normalising%s",
@@ -297,134 +240,17 @@ class TrajectoryDiffusion(torch.nn.Module):
             if generator is not None:
                 raise ValueError("a distributed fit draws from one stream per shard, seeded by "
                                  "DistributedConfig.seed: pass no generator")
-            from torchrl_coda.diffusion.distributed import fit_distributed
-
             return fit_distributed(self, data, steps, config=distributed, condition=condition,
                                    progress=progress, checkpoint_path=checkpoint_path,
                                    checkpoint_every=checkpoint_every, callback=callback,
                                    resume_from=resume_from)
-        if resume_from is not None:
-            state = load_checkpoint(resume_from, map_location=self.device)
-            _require_model_checkpoint(state, resume_from)
-            self.load_state(state)
-            generator = _restore_generator(state, generator)
-        else:
-            state = None
-        steps = self._fit_arguments(data, steps, condition, checkpoint_every, state, resume_from)
-        if generator is None:
-            generator = self.generator
-        self.generator = generator
-        self._fit_target = self.step + steps
-        losses: list[float] = []
-        pending: list[int] = []
-        previous = install_deferring_handlers(pending) if checkpoint_path is not None else {}
-        self.denoiser.train()
-        bar = tqdm(range(steps), desc="diffusion fit", disable=not progress, leave=False)
-        try:
-            for _ in bar:
-                value = self._train_step(condition, generator)
-                losses.append(value)
-                try:
-                    if callback is not None:
-                        callback(self.step, value)
-                except KeyboardInterrupt:
-                    if checkpoint_path is not None:
-                        self.save(checkpoint_path)
-                    raise
-                if pending:
-                    break
-                if progress and self.step % 50 == 0:
-                    bar.set_postfix(loss=f"{value:.4f}")
-                if checkpoint_path is not None and self.step % checkpoint_every == 0:
-                    self.save(checkpoint_path)
-            if checkpoint_path is not None:
-                self.save(checkpoint_path)
-        finally:
-            for sig, handler in previous.items():
-                signal.signal(sig, handler)
-            bar.close()
-            self.denoiser.eval()
-        if pending:  # saved at a step boundary: now let the previous handler act
-            signal.raise_signal(pending[0])
-        return losses
-
-    def _fit_arguments(self, data, steps: int | None, condition: Condition | None, checkpoint_every: int,
-                       state: dict | None = None, resume_from=None) -> int:
-        """The checks shared by :meth:`fit` and ``fit_distributed``; prepares ``data``; returns the steps to run.
-
-        ``state`` is the checkpoint resumed from (``steps=None`` then means the steps its fit had left).
-        """
-        if state is not None and steps is None:
-            if state.get("fit_target") is None:
-                raise ValueError(
-                    f"checkpoint {os.fspath(resume_from)!r} does not record how many steps "
-                    "its fit had left; pass steps="
-                )
-            steps = max(int(state["fit_target"]) - self.step, 0)
-        if steps is None:
-            steps = DEFAULT_FIT_STEPS
-        if steps < 0:
-            raise ValueError(f"fit steps must be >= 0, got {steps}")
-        if checkpoint_every < 1:
-            raise ValueError(f"checkpoint_every must be >= 1, got {checkpoint_every}")
-        if data is not None:
-            self.prepare_data(data)
-        if self._data is None:
-            raise ValueError("fit() needs data the first time it is called (and after load())")
-        if (self.config.cond_dim > 0) != (condition is not None):
-            raise ValueError(
-                "a conditional model (cond_dim > 0) needs condition=..., an unconditional one "
-                f"takes none (cond_dim = {self.config.cond_dim})"
-            )
-        return steps
-
-    def _draw_batch(self, condition: Condition | None, generator: torch.Generator | None,
-                    batch_size: int | None = None):
-        """A random batch of normalised windows ``[b, C, H]`` and its condition and dropout mask.
-
-        Draws, in this order, the window indices and (conditional models) the condition and its
-        dropout mask from ``generator``; ``batch_size`` defaults to ``config.batch_size``.
-        """
-        h, dev = self.config.horizon, self.device
-        starts, norm, raw = self._data["starts"], self._data["norm"], self._data["raw"]
-        b = self.config.batch_size if batch_size is None else batch_size
-        pick = randint(starts.numel(), (b,), generator, device=dev)
-        x = gather_windows(norm, starts[pick], h)
-        cond = mask = None
-        if condition is not None:
-            windows = self.layout.from_channels(gather_windows(raw, starts[pick], h))
-            cond = condition(windows, generator).to(dev, torch.float32)
-            mask = rand(x.shape[0], generator, device=dev) >= self.config.cond_dropout
-        return x, cond, mask
-
-    def _train_step(self, condition: Condition | None, generator: torch.Generator | None) -> float:
-        """One Adam step on a random batch of windows; returns the loss."""
-        x, cond, mask = self._draw_batch(condition, generator)
-        with network_autocast(self.config.autocast, self.device):  # None: a no-op
-            loss = edm_loss(self.denoiser, x, self.config.loss, cond=cond, cond_mask=mask,
-                            generator=generator)
-        self.optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        if self.config.grad_clip is not None:
-            torch.nn.utils.clip_grad_norm_(self.denoiser.parameters(), self.config.grad_clip)
-        self.set_learning_rate()
-        self.optimizer.step()
-        self.ema.update_parameters(self.denoiser)
-        self.step += 1
-        return float(loss.detach())
+        return fit_local(self, data, steps, condition=condition, generator=generator, progress=progress,
+                         checkpoint_path=checkpoint_path, checkpoint_every=checkpoint_every, callback=callback,
+                         resume_from=resume_from)
 
     def learning_rate(self) -> float:
-        """The Adam learning rate of the next step under ``config.lr_schedule``."""
-        if self.config.lr_schedule == "constant" or not self._fit_target:
-            return self.config.lr
-        progress = min(self.step / self._fit_target, 1.0)
-        return self.config.lr * 0.5 * (1.0 + math.cos(math.pi * progress))
-
-    def set_learning_rate(self) -> None:
-        """Write :meth:`learning_rate` into the optimiser (before each step of a fit)."""
-        lr = self.learning_rate()
-        for group in self.optimizer.param_groups:
-            group["lr"] = lr
+        """The Adam learning rate of the next step under ``config.lr_schedule`` (:func:`~torchrl_coda.diffusion.fitting.learning_rate`)."""
+        return learning_rate(self)
 
     # ------------------------------------------------------------------ sampling
     @torch.no_grad()
@@ -531,7 +357,7 @@ class TrajectoryDiffusion(torch.nn.Module):
             ValueError: a truncated/corrupt file, or not a ``TrajectoryDiffusion`` checkpoint.
         """
         state = load_checkpoint(path, map_location if map_location is not None else "cpu")
-        _require_model_checkpoint(state, path)
+        require_model_checkpoint(state, path)
         try:
             config = DiffusionConfig.from_dict(state["config"])
             layout = TrajectoryLayout(**state["layout"])
@@ -539,7 +365,7 @@ class TrajectoryDiffusion(torch.nn.Module):
             raise ValueError(f"checkpoint {os.fspath(path)!r} has an invalid config/layout: {err}") from err
         model = cls(layout, config, device=device)
         model.load_state(state)
-        model.generator = _restore_generator(state, None)
+        model.generator = restore_generator(state, None)
         return model
 
     def load_state(self, state: dict) -> None:
@@ -589,34 +415,3 @@ def _normal(v):
     if isinstance(v, (list, tuple)):
         return [_normal(x) for x in v]
     return v
-
-
-def _require_model_checkpoint(state: dict, path) -> None:
-    fmt = state.get("format")
-    if fmt is not None and not (isinstance(fmt, int) and 1 <= fmt <= CHECKPOINT_FORMAT):
-        raise ValueError(
-            f"checkpoint {os.fspath(path)!r} has format {fmt!r}; this version reads formats 1 to "
-            f"{CHECKPOINT_FORMAT} (upgrade torchrl_coda)"
-        )
-    for key in ("layout", "config", "denoiser", "ema", "normalizer"):
-        if key not in state:
-            raise ValueError(f"checkpoint {os.fspath(path)!r} is not a TrajectoryDiffusion "
-                             f"checkpoint (missing {key!r})")
-
-
-def _restore_generator(state: dict, generator: torch.Generator | None) -> torch.Generator | None:
-    """Put a checkpoint's generator state into ``generator`` (or a new generator)."""
-    saved = state.get("generator")
-    if saved is None:
-        return generator
-    try:
-        if generator is None:
-            generator = torch.Generator(device=state.get("generator_device") or "cpu")
-        generator.set_state(saved)
-    except RuntimeError as err:
-        raise ValueError(
-            f"the checkpoint's training generator ({state.get('generator_device')}) cannot be "
-            f"restored here: {err}; pass a generator on "
-            f"{state.get('generator_device')} or none"
-        ) from err
-    return generator

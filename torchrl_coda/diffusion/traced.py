@@ -23,7 +23,7 @@ not a tensor, or for batches under ``min_batch`` (a trace costs about two forwar
 record, which a small batch does not win back). ``torch.jit.optimized_execution(False)`` replays
 the recorded graph as it is, with no graph-level rewrites. ``torch.jit.trace`` is deprecated in
 torch 2.13 (in favour of ``torch.compile``, which compiles this network in about 20 s and runs it
-no faster: ``benchmarks/forward_bound.py --compile``); ``DiffusionConfig(trace_sampling=False)``
+no faster: measured by the retired ``benchmarks/forward_bound.py --compile``, at commit 279da24); ``DiffusionConfig(trace_sampling=False)``
 calls the module throughout.
 """
 

@@ -7,7 +7,7 @@
       -> ConsistentInfoWrapper      (same info keys at reset and step)
       -> EpisodeSeedWrapper         (optional: seed every reset from a counter, for resumable runs)
       -> PettingZooWrapper(return_state=True, group_map={"agent": [...]})
-      -> TransformedEnv(DoubleToFloat, RewardSum)
+      -> TransformedEnv(InitTracker, DoubleToFloat, RewardSum)
 
 Key layout (``torchrl_coda.data.keys``)::
 
@@ -18,6 +18,15 @@ Key layout (``torchrl_coda.data.keys``)::
     ("agent", "episode_reward") [N, 1]   running episode return (``RewardSum``)
     ("next", "agent", "reward") [N, 1]   team reward, identical for all agents
     ("next", "done" | "terminated" | "truncated") [1] and the per-agent copies [N, 1]
+    is_init                    [1]       bool, True on the first step of an episode (``InitTracker``)
+
+``"is_init"`` (TorchRL's ``InitTracker``, first in the transform chain, as in TorchRL's recurrent
+examples) is what recurrent policies read to start a new episode: the reset step carries ``True``, every
+later step ``False`` (the env writes ``("next", "is_init")`` False and ``step_mdp`` moves it to the root).
+A :class:`~torchrl_coda.modules.GRUActor` stepping through an episode also needs its hidden state carried:
+``env.append_transform(actor.make_tensordict_primer())``; without it the actor raises at the second step
+instead of silently restarting its GRU. ``is_init`` is bookkeeping, not data: the vault writer
+(``transitions_to_leaves``) ignores it.
 
 Agents of one partition may see observations of different sizes (HalfCheetah ``"6x1"``: 9, 9, 8, 9, 9, 8);
 TorchRL's one-group ``[N, O]`` layout needs one size, so shorter observations are padded with trailing
@@ -37,7 +46,7 @@ from typing import Any
 
 import numpy as np
 from pettingzoo.utils import BaseParallelWrapper
-from torchrl.envs import DoubleToFloat, PettingZooWrapper, RewardSum, TransformedEnv
+from torchrl.envs import Compose, DoubleToFloat, InitTracker, PettingZooWrapper, RewardSum, TransformedEnv
 
 from torchrl_coda.data.keys import GROUP
 
@@ -274,8 +283,8 @@ def make_mamujoco_env(
         **kwargs: forwarded to ``mamujoco_v1.parallel_env``.
 
     Returns:
-        A ``TransformedEnv`` (``PettingZooWrapper`` + ``DoubleToFloat`` + ``RewardSum``), batch size ``[]``,
-        one agent group ``"agent"``; see the module docstring for the keys and shapes.
+        A ``TransformedEnv`` (``PettingZooWrapper`` + ``InitTracker`` + ``DoubleToFloat`` + ``RewardSum``),
+        batch size ``[]``, one agent group ``"agent"``; see the module docstring for the keys and shapes.
     """
     if config is None:
         config = MaMuJoCoConfig(
@@ -292,6 +301,7 @@ def make_mamujoco_env(
             device=config.device,
             seed=config.seed,
         )
-    env = TransformedEnv(base, DoubleToFloat())
+    # InitTracker first (TorchRL's recurrent examples): "is_init" True at every reset, False after a step
+    env = TransformedEnv(base, Compose(InitTracker(), DoubleToFloat()))
     env.append_transform(RewardSum(in_keys=[(GROUP, "reward")], out_keys=[(GROUP, "episode_reward")]))
     return env

@@ -29,10 +29,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+from tensordict import TensorDict
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from torchrl_coda.data.keys import GROUP
+from torchrl_coda.data.polynomial import PolynomialDatasetConfig, sample_behaviour_actions, transitions_from_actions
 
 RewardFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -295,3 +297,22 @@ def make_polynomial_env(
         env.set_seed(seed)
     env.polynomial_game = penv.game
     return env
+
+
+def make_polynomial_dataset(
+    game="twin_peaks",
+    config: PolynomialDatasetConfig = PolynomialDatasetConfig(),
+    generator: torch.Generator | None = None,
+) -> TensorDict:
+    """An offline dataset of a polynomial game.
+
+    Args:
+        game: anything :func:`make_game` accepts.
+        config: behaviour distribution and size.
+        generator: RNG (same seed ⇒ same dataset).
+
+    Returns:
+        Transition TensorDict ``[config.size]`` (see :func:`transitions_from_actions`).
+    """
+    g = make_game(game)
+    return transitions_from_actions(sample_behaviour_actions(config, generator=generator), g.reward)

@@ -16,11 +16,19 @@ Recurrent contract (as :class:`torchrl.modules.GRUModule`):
   ``[*B, T, N, A]``. Windows without resets after ``t = 0`` run through the fused ``torch.nn.GRU``
   kernel in one call; a window with a reset inside falls back to one fused call per step.
 - **step mode** (the default, as in TorchRL): the TensorDict is ``[*B]``; reads the observation
-  ``[*B, N, O]``, the hidden state ``("agent", "rhs")`` ``[*B, N, H]`` (zeros when absent) and
-  ``"is_init"`` ``[*B, 1]``; writes the action and ``("next", "agent", "rhs")``. With
-  ``TransformedEnv(env, actor.make_tensordict_primer())`` an ``env.rollout(...)`` carries the hidden
+  ``[*B, N, O]``, the hidden state ``("agent", "rhs")`` ``[*B, N, H]`` and ``"is_init"`` ``[*B, 1]``
+  (TorchRL's ``InitTracker``, which ``make_mamujoco_env`` adds); zeroes the hidden state where
+  ``is_init`` is True; writes the action and ``("next", "agent", "rhs")``. With
+  ``env.append_transform(actor.make_tensordict_primer())`` an ``env.rollout(...)`` carries the hidden
   state through the episode (the primer declares ``("agent", "rhs")`` so ``step_mdp`` keeps it, and
   zeroes it at every reset).
+
+  A step-mode call **without** ``("agent", "rhs")`` starts from a zero hidden state, which is only right
+  on an episode's first step: it is allowed when ``"is_init"`` is present and True for every row, and
+  raises a ``RuntimeError`` naming the fix otherwise (``is_init`` absent, or False for some row), since
+  the GRU would otherwise silently restart at every step of a rollout whose env lacks the primer. Window
+  mode and the plain-tensor ``forward_step`` / ``forward_sequence`` are not checked (``h=None`` there
+  means "from a zero state" by definition).
 """
 
 from __future__ import annotations
@@ -219,10 +227,33 @@ class GRUActor(TensorDictModuleBase):
                 raise ValueError("GRUActor in recurrent mode needs a [*B, T] TensorDict (time last)")
             action, _ = self.forward_sequence(obs, is_init)
         else:
-            action, h = self.forward_step(obs, tensordict.get(self.hidden_key, None), is_init)
+            h = tensordict.get(self.hidden_key, None)
+            if h is None:
+                self._check_episode_start(is_init)
+            action, h = self.forward_step(obs, h, is_init)
             tensordict.set(("next", *self.hidden_key), h)
         tensordict.set(self.action_key, action)
         return tensordict
+
+    def _check_episode_start(self, is_init: torch.Tensor | None) -> None:
+        """Step mode without a hidden state: only an episode's first step (``is_init`` all True) starts from zero."""
+        if is_init is not None and bool(is_init.all()):
+            return
+        key = self.hidden_key[0] if len(self.hidden_key) == 1 else self.hidden_key
+        if is_init is None:
+            why = 'the TensorDict has no "is_init" (TorchRL InitTracker) to say it is an episode start'
+        else:
+            n_rows = is_init.reshape(-1).numel()
+            n_false = int((~is_init.bool()).sum())
+            why = f'"is_init" is False for {n_false} of {n_rows} row(s) (not an episode start)'
+        next_key = ("next", *self.hidden_key)
+        raise RuntimeError(
+            f"GRUActor (step mode) got no hidden state {key!r} and {why}: starting from a zero hidden "
+            "state here would silently restart the GRU at every step. In an env rollout carry the hidden "
+            "state with env.append_transform(actor.make_tensordict_primer()); otherwise pass the hidden "
+            f"state {key!r} (the previous step's {next_key!r}), set \"is_init\" True on an episode's "
+            "first step, or unroll [*B, T] windows in window mode (torchrl.modules.set_recurrent_mode(True))."
+        )
 
     def make_tensordict_primer(self):
         """A ``TensorDictPrimer`` declaring ``("agent", "rhs")`` ``[N, H]`` (zeros at every reset)."""

@@ -17,7 +17,7 @@ the actor on the probe (no sampling); each refresh and its cause (``"first"``, `
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
 import torch
 from tensordict import TensorDictBase
@@ -25,8 +25,15 @@ from tensordict import TensorDictBase
 from torchrl_coda.diffusion.guidance import pool_log_likelihood
 from torchrl_coda.diffusion.process_group import any_rank
 
-if TYPE_CHECKING:
-    from torchrl_coda.replay.synthetic import SyntheticSource
+
+class PoolSource(Protocol):
+    """What the schedule reads of its source (a :class:`~torchrl_coda.replay.synthetic.SyntheticSource`):
+    the guidance that scores a pool (``None``: unguided), the model whose layout the windows have, and
+    whether generation is sharded over ranks (then every rank regenerates together)."""
+
+    guidance: Any
+    model: Any
+    sharded: bool
 
 
 REFRESH_CAUSES = ("first", "period", "stale", "manual", "restored")
@@ -78,7 +85,7 @@ class RefreshSchedule:
 
     def __init__(
         self,
-        source: SyntheticSource,
+        source: PoolSource,
         *,
         refresh_every: int | None,
         stale_nats: float | None = None,

@@ -82,7 +82,7 @@ def _known_fill(key: tuple, rows: TensorDictBase, have: set, dst: torch.Tensor) 
         dst.fill_(-1)  # no storage slot / no episode of the dataset
     elif leaf in ("priority_weight", "validity_mask"):
         dst.fill_(1)
-    elif leaf == "td_error" or key in (("next_missing",), (IS_INIT,)):
+    elif leaf == "td_error" or key in (("next_missing",), (IS_INIT,), ("next", IS_INIT)):
         dst.zero_()  # a synthetic step's successor is known; not an episode start
     elif key[0] == "collector":
         if leaf == "mask":
@@ -131,7 +131,8 @@ def conform_to(rows: TensorDictBase, like: TensorDictBase, fill: Mapping | None 
     ``"index"`` (any ``(..., "index")``), ``"index_generation"``,
     ``"anchor_index"``, ``"episode"``                         -1: no storage slot, no dataset episode
     ``"priority_weight"``, ``"validity_mask"``                1 (not importance-weighted; valid)
-    ``"td_error"``, ``"next_missing"``, ``"is_init"``         0 / False (the successor is known, no reset)
+    ``"td_error"``, ``"next_missing"``, ``"is_init"``,
+    ``("next", "is_init")`` (TorchRL's ``InitTracker``)       0 / False (the successor is known, no reset)
     ``("collector", "mask")``                                 True (steps after a terminal: see
                                                               :func:`cut_after_terminal`)
     ``("collector", "slice_end")``                            True at a window's last step (one slice each)

@@ -27,7 +27,8 @@ from tensordict import TensorDictBase
 from torchrl.data import TensorDictReplayBuffer, TensorStorage
 from tqdm.auto import tqdm
 
-from torchrl_coda.data.polynomial import PolynomialDatasetConfig, make_polynomial_dataset
+from torchrl_coda.data.polynomial import PolynomialDatasetConfig
+from torchrl_coda.envs.polynomial import make_polynomial_dataset
 from torchrl_coda.diffusion import DiffusionConfig, HeunSamplerConfig, PolicyGuidance, TrajectoryDiffusion, UNet1DConfig
 from torchrl_coda.envs import brud_field_multiplication, brud_fixed_point_twin_peaks, make_game
 from torchrl_coda.modules import BiasActor, KnownRewardCritic
@@ -44,7 +45,43 @@ OPTIMUM_TOL = 1e-3  # "reached the optimum": |R - R*| <= 1e-3
 
 @dataclass
 class PolynomialExperimentConfig:
-    """Settings of the figure run (paper Tables "Polynomial games" and "MADDPG configuration")."""
+    """Settings of the figure run (paper Tables "Polynomial games" and "MADDPG configuration").
+
+    Args:
+        games: polynomial games to run (``multiplication``, ``twin_peaks``).
+        methods: the ways of feeding the learner (``METHODS``: ``none``, ``unconditional``,
+            ``return_conditioned``, ``coda_cfg``, ``coda_guidance``).
+        seeds: learner seeds per (game, method); the baselines that depend on a diffusion fit vary from seed
+            to seed (and machine).
+        behaviour: offline behaviour distribution of the dataset (``uniform``: full coverage, centred).
+        dataset_size: offline transitions per game (paper: 4000).
+        diffusion_steps: fit steps of each diffusion model.
+        diffusion_batch: samples per diffusion fit step.
+        diffusion_lr: Adam learning rate of the diffusion fits (paper: 1e-2).
+        diffusion_width: U-Net width of the diffusion models (paper: embedding 32).
+        sampler_steps: Heun steps of the sampler.
+        learner_steps: updates of the baselines (they drift slowly to their BRUD points).
+        coda_learner_steps: updates of the CODA methods (at K = 3 they converge in < 50).
+        batch_size: transitions per learner batch.
+        lr: SGD learning rate of the learner.
+        refresh_every: updates between regenerations of the baselines' pools (which ignore the policy).
+        coda_refresh_every: updates between regenerations of the CODA pools (stable iff (1 - 2 lr)^K > 3/7).
+        stale_nats: ``coda_guidance`` only: also regenerate when the pool's log-likelihood per action entry
+            under the current policy has fallen by this many nats (``None``: off).
+        stale_check_every: updates between staleness checks (one actor forward each).
+        num_synthetic: synthetic trajectories per regeneration.
+        ratio: synthetic fraction α of each batch.
+        guidance_scale: λ of policy guidance (the action block has only 2 dims here).
+        cfg_scale: classifier-free guidance scale of the conditioned models (paper: 1.0).
+        cond_noise: std s of the policy condition ``y ~ N(a, s^2)`` of the ``coda_cfg`` model.
+        return_quantile: quantile of the dataset's rewards that ``return_conditioned`` asks for.
+        tail: the reached point is the mean θ over the last ``tail`` updates (averages out SGD noise).
+        workers: processes running the games side by side (1: in this process).
+        seed: base seed of the data, the diffusion fits and the learner seeds.
+        out: output folder (``results.json``, plots, ``table.md``, ``summary.json``, ``models/``).
+        device: where the diffusion models train and sample (``cpu``, ``cuda``, ``auto``).
+        quick: tiny settings for a smoke run (1 seed, short fits and runs).
+    """
 
     games: tuple[str, ...] = ("multiplication", "twin_peaks")
     methods: tuple[str, ...] = METHODS
@@ -240,7 +277,7 @@ def run_game(game: str | object, cfg: PolynomialExperimentConfig, data: TensorDi
             :func:`torchrl_coda.envs.make_game`.
         cfg: the experiment's settings.
         data: your own offline transitions ``[T]`` in the layout of
-            :func:`torchrl_coda.data.make_polynomial_dataset` (joint actions in ``[-1, 1]^2``,
+            :func:`torchrl_coda.envs.make_polynomial_dataset` (joint actions in ``[-1, 1]^2``,
             rewards from the game); ``None``: ``cfg.dataset_size`` transitions of ``cfg.behaviour``.
 
     Returns:

@@ -21,7 +21,7 @@ from collections import defaultdict
 from collections.abc import Sequence
 from pathlib import Path
 
-from torchrl_coda.train.mamujoco import arm_name
+from torchrl_coda.train.mamujoco_config import arm_name
 from torchrl_coda.train.paired import paired_difference, seeds_to_finals
 
 __all__ = ["collect_runs", "mean_se", "dataset_mean_return", "discounted_return_to_go", "dataset_q_reference", "summarise",

@@ -87,7 +87,8 @@ def plot_critic(summary: dict, path: str | Path) -> None:
         if summary[ds].get("q_monte_carlo"):
             ax.axhline(summary[ds]["q_monte_carlo"], color="k", lw=0.8, ls=":", label="dataset MC return-to-go")
         ax.set(title=ds, xlabel="update", ylabel="mean Q")
-        ax.legend(fontsize=6)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=6)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

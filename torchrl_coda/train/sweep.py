@@ -20,7 +20,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
-from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig, run_dir
+from torchrl_coda.train.mamujoco_config import MaMuJoCoTrainConfig, run_dir
 
 __all__ = ["grid_configs", "run_status", "train_command", "fit_command", "grid_commands", "run_grid"]
 
