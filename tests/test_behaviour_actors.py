@@ -5,6 +5,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
+from torchrl_coda.modules import AgentMLP
 from torchrl_coda.modules.behaviour_actors import load_behaviour_actors
 
 
@@ -25,5 +26,6 @@ def test_per_agent_mlps_load_as_one_actor_and_missing_files_are_named(tmp_path):
     (tmp_path / "Bad_actor_0.pt").write_bytes(b"not a state dict")
     with pytest.raises(ValueError, match="is not a behaviour actor"):
         load_behaviour_actors(tmp_path, "Bad")
-    with pytest.raises(ValueError, match="observations have 2 agents, the behaviour actors 3"):
+    assert isinstance(actor.module, AgentMLP)  # one shape for all agents: batched
+    with pytest.raises(ValueError, match="has 2 agents, the MLPs are for 3"):
         actor(TensorDict({("agent", "observation"): torch.randn(4, 2, 5)}, [4]))

@@ -87,3 +87,21 @@ def test_sampler_benchmark_quick(tmp_path):
     assert r["notes"]["autocast"] == "bfloat16" and "unguided_over_unguided_bf16" in r["ratios"]
     close = r["notes"]["bf16_vs_fp32_samples"]  # bfloat16 forwards, the same noise: close samples
     assert 0 < close["max_abs_diff_normalised"] < 0.5 and close["max_abs_diff_channel_mean"] < 0.1
+
+
+def test_collect_steps_benchmark_quick(tmp_path):
+    out = tmp_path / "collect_steps.json"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "benchmarks" / "collect_steps.py"), "--quick", "--scenarios", "2halfcheetah",
+         "--out", str(out)],
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r = json.loads(out.read_text())
+    e = r["results"]["2halfcheetah"]
+    assert e["target_steps_per_s"] == 250.0 and e["env_only_steps_per_s"] > 0
+    assert len(e["current"]["steps_per_s"]) == 1 and e["current"]["median_steps_per_s"] > 0
+    if r["baseline_commit"] is not None:  # a git checkout: today's learner beside the old one, same FLOPs
+        assert e["baseline"]["update_flops"] == e["current"]["update_flops"] > 0
+        assert e["speedup_current_over_baseline"] > 0

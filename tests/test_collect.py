@@ -61,8 +61,14 @@ def test_writes_four_vaults_and_cards(run_a):
     for uid in ("Poor", "Medium", "Good"):
         card = cards[uid]
         assert card["episodes"] == 2 and card["transitions"] == 80 and card["noise_sigma"] == 0.2
-        assert (vdir / "policies" / f"{uid}_actor.pt").is_file()
+        assert (vdir / "policies" / f"{uid}_actor_0.pt").is_file() and (vdir / "policies" / f"{uid}_actor_1.pt").is_file()
     assert cards["Replay"]["transitions"] == 240 and cards["Replay"]["episodes"] == 6
+    # the stored actors load as the behaviour policy and act on the vault's observations
+    from torchrl_coda.modules.behaviour_actors import load_behaviour_actors
+
+    good = load_behaviour_actors(vdir / "policies", "Good")
+    td = load_vault(vdir, "Good")[:5]
+    assert good(td.select(("agent", "observation")))["agent", "action"].shape == (5, 2, 3)
     # Good is the best evaluated snapshot
     snaps = json.loads((out / "summary.json").read_text())["snapshots"]
     assert cards["Good"]["snapshot"]["eval_return"] == max(s["eval_return"] for s in snaps)

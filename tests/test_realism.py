@@ -68,6 +68,16 @@ def test_held_out_split_spreads_the_episodes(rollouts):
     assert fit.shape[0] + held.shape[0] == rollouts.shape[0]
     with pytest.raises(ValueError, match="hold out"):
         held_out_split(rollouts, episodes=6)
+    # episodes that end early (Ant's terminations) are passed over when shorter than the windows
+    short = rollouts.clone()
+    ids = short["episode"].clone()
+    ids[(ids == 1) & (torch.arange(ids.numel()) % 2 == 0)] = 99  # episode 1 loses half of its steps to id 99
+    short.set("episode", ids)
+    n1 = int((ids == 1).sum())
+    _, held = held_out_split(short, episodes=2, min_length=n1 + 1)
+    assert 1 not in torch.unique(held["episode"]).tolist() and 99 not in torch.unique(held["episode"]).tolist()
+    with pytest.raises(ValueError, match="at least 10000 steps"):
+        held_out_split(rollouts, episodes=2, min_length=10_000)
 
 
 def test_real_windows_are_the_floor(reference, simulator):

@@ -2,9 +2,11 @@
 
 ``<vault>/policies/<uid>_actor_<i>.pt`` holds agent i's deterministic MATD3 actor (an
 ``nn.Sequential`` MLP ``O -> W -> W -> A`` with ReLU and a tanh output; DESIGN §7 / the vaults'
-README). :func:`load_behaviour_actors` stacks them into one ``TensorDictModule`` that reads
-``("agent", "observation") [*B, N, O]`` and writes ``("agent", "action") [*B, N, A]``: the shape
-``PolicyGuidance`` and the learner's evaluation expect.
+README; ``python -m torchrl_coda.train.collect`` writes the same files). :func:`load_behaviour_actors`
+stacks them into one ``TensorDictModule`` that reads ``("agent", "observation") [*B, N, O]`` and
+writes ``("agent", "action") [*B, N, A]``: the shape ``PolicyGuidance`` and the learner's evaluation
+expect. Agents whose MLPs have one shape run batched (:class:`~torchrl_coda.modules.AgentMLP`);
+otherwise one after the other (:class:`PerAgentMLP`).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from tensordict.nn import TensorDictModule
 from torch import nn
 
 from torchrl_coda.data.keys import GROUP
+from torchrl_coda.modules.ensemble import AgentMLP
 
 
 class PerAgentMLP(nn.Module):
@@ -58,10 +61,13 @@ def load_behaviour_actors(folder: str | Path, uid: str = "Good") -> TensorDictMo
         there = sorted(p.name for p in folder.glob("*_actor_*.pt")) if folder.exists() else []
         raise FileNotFoundError(f"no behaviour actors {uid!r} in {folder} ({uid}_actor_0.pt missing); "
                                 f"found: {there or 'nothing'}")
-    nets = []
+    nets, states = [], []
     for f in files:
         try:
-            nets.append(_mlp_from_state_dict(torch.load(f, weights_only=True, map_location="cpu")))
+            states.append(torch.load(f, weights_only=True, map_location="cpu"))
+            nets.append(_mlp_from_state_dict(states[-1]))
         except (RuntimeError, KeyError, ValueError, AttributeError, pickle.UnpicklingError) as err:
             raise ValueError(f"{f} is not a behaviour actor (an MLP state dict): {err}") from err
-    return TensorDictModule(PerAgentMLP(nets), in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "action")])
+    shapes = {tuple(tuple(v.shape) for _, v in sorted(s.items())) for s in states}
+    net = AgentMLP.from_agent_state_dicts(states) if len(shapes) == 1 else PerAgentMLP(nets)
+    return TensorDictModule(net, in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "action")])

@@ -18,6 +18,7 @@ from torch import nn
 from torchrl.modules import MLP
 
 from torchrl_coda.data.keys import GROUP, STATE
+from torchrl_coda.modules.ensemble import EnsembleLinear
 
 ACTION_KEY: NestedKey = (GROUP, "action")
 VALUE_KEY: NestedKey = (GROUP, "state_action_value")
@@ -162,23 +163,6 @@ class TwinCriticConfig:
     num_critics: int = 2
 
 
-class _EnsembleLinear(nn.Module):
-    """K independent affine maps evaluated in one batched matmul: ``[K, M, I] -> [K, M, O]``."""
-
-    def __init__(self, k: int, in_features: int, out_features: int):
-        super().__init__()
-        bound = 1.0 / in_features**0.5  # torch.nn.Linear's default init, per critic
-        self.weight = nn.Parameter(torch.empty(k, in_features, out_features).uniform_(-bound, bound))
-        self.bias = nn.Parameter(torch.empty(k, 1, out_features).uniform_(-bound, bound))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if x.dim() == 2:  # [M, I] shared by all critics: one [M, I] @ [I, K*O] matmul
-            k, i, o = self.weight.shape
-            w = self.weight.permute(1, 0, 2).reshape(i, k * o)
-            return (x @ w).reshape(-1, k, o).transpose(0, 1) + self.bias
-        return torch.baddbmm(self.bias, x, self.weight)
-
-
 class TwinCritic(TensorDictModuleBase):
     """``Q_k(s, a_1..a_N)`` for ``k = 1..K``: K MLPs over ``state ⊕ flatten(joint action)``, batched.
 
@@ -194,7 +178,7 @@ class TwinCritic(TensorDictModuleBase):
         super().__init__()
         self.config = c = config
         widths = [c.state_dim + c.n_agents * c.action_dim, *c.num_cells, 1]
-        self.layers = nn.ModuleList(_EnsembleLinear(c.num_critics, i, o) for i, o in zip(widths[:-1], widths[1:]))
+        self.layers = nn.ModuleList(EnsembleLinear(c.num_critics, i, o) for i, o in zip(widths[:-1], widths[1:]))
         self.in_keys = [STATE, ACTION_KEY]
         self.out_keys = [VALUE_KEY]
 

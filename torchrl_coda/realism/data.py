@@ -14,21 +14,30 @@ def vault_transitions(vault: str | None = None, dataset: str = "Replay") -> Tens
     return data.storage.get(torch.arange(len(data)))
 
 
-def held_out_split(transitions: TensorDictBase, episodes: int = 5) -> tuple[TensorDictBase, TensorDictBase]:
+def held_out_split(transitions: TensorDictBase, episodes: int = 5,
+                   min_length: int = 1) -> tuple[TensorDictBase, TensorDictBase]:
     """``(fit, held_out)``: ``episodes`` episodes evenly spread over the episode ids are held out.
 
     Spread, not the last ones: a Replay vault is ordered by training progress, so its last
     episodes come from the best behaviour policy and would not look like the rest of the data.
+    Only episodes of at least ``min_length`` steps are held out (the realism windows' horizon:
+    in an env whose episodes end early, e.g. Ant when its body is unhealthy, a short episode
+    would give no window).
 
     Raises:
-        KeyError: no ``"episode"`` key; ValueError: fewer than ``episodes + 1`` episodes.
+        KeyError: no ``"episode"`` key; ValueError: fewer than ``episodes`` episodes of
+        ``min_length`` steps, or nothing left to fit on.
     """
     if "episode" not in transitions.keys():
         raise KeyError("held_out_split needs an 'episode' id key (VaultDataset gives one)")
     ids = transitions.get("episode").reshape(-1)
-    unique = torch.unique(ids)
+    unique, counts = torch.unique(ids, return_counts=True)
     if unique.numel() <= episodes:
         raise ValueError(f"cannot hold out {episodes} episodes of {unique.numel()}: keep at least one to fit on")
-    picks = ((torch.arange(episodes) + 0.5) * unique.numel() / max(episodes, 1)).long()
-    held = torch.isin(ids, unique[picks])
+    long_enough = unique[counts >= min_length]
+    if long_enough.numel() < episodes:
+        raise ValueError(f"cannot hold out {episodes} episodes of at least {min_length} steps: the data have "
+                         f"{long_enough.numel()}")
+    picks = ((torch.arange(episodes) + 0.5) * long_enough.numel() / max(episodes, 1)).long()
+    held = torch.isin(ids, long_enough[picks])
     return transitions[~held], transitions[held]

@@ -1,32 +1,43 @@
 """MATD3 behaviour learner used to generate offline datasets (``torchrl_coda.train.collect``).
 
-Per-agent deterministic actors on their own observation (``MultiAgentMLP``, no parameter sharing, tanh
-output) and one pair of twin centralised critics ``Q(state, joint action)`` shared by all agents (the
-reward is shared), trained with TorchRL's ``TD3Loss``: target policy smoothing (noise 0.2 clipped to
-±0.5), clipped double-Q, delayed actor updates (every ``policy_delay`` critic updates), soft target
-updates (``SoftUpdate``, τ). The actor loss is ``-Q₁(s, μ(o))`` with every agent's action from its
-current policy (the joint update, as in the shared datasets' recipe). Only ``terminated`` stops
-bootstrapping: time-limit truncations bootstrap.
+Per-agent deterministic actors on their own observation (no parameter sharing, tanh output), all
+agents in one batched forward/backward (:class:`~torchrl_coda.modules.AgentMLP`), and one pair of
+twin centralised critics ``Q_k(state, joint action)`` shared by all agents (the reward is shared),
+batched the same way (:class:`~torchrl_coda.modules.TwinCritic`). One update (TD3, as in the shared
+datasets' recipe):
+
+- critics: ``y = r + γ (1 − terminated) min_k Q̄_k(s', clip(μ̄(o') + ε, −1, 1))`` with target policy
+  smoothing ``ε = clip(N(0, 0.2²), ±0.5)``; loss ``mean_B Σ_k (Q_k(s, a) − y)²``;
+- every ``policy_delay`` critic updates: the actors by ``−mean_B Q₁(s, μ(o))``, every agent's action
+  from its current policy (the joint update), then the soft target update ``θ̄ ← (1 − τ) θ̄ + τ θ``
+  of actors and critics.
+
+Only ``terminated`` stops bootstrapping: time-limit truncations bootstrap. The update is written on
+tensors (no ``vmap``, no per-agent loop): it was TorchRL's ``TD3Loss`` over a ``MultiAgentMLP``
+before, the same computation, whose per-call overhead made four agents train at a sixth of the
+env's speed (``benchmarks/collect_steps.py``).
 
 Shapes: ``("agent", "observation") [*B, N, O]``, ``state [*B, S]``, ``("agent", "action") [*B, N, A]``.
 """
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule, TensorDictSequential
-from torch import nn
-from torchrl.modules import AdditiveGaussianModule, MultiAgentMLP
-from torchrl.objectives import SoftUpdate, TD3Loss
+from torchrl.modules import AdditiveGaussianModule
 
 from torchrl_coda.data.keys import GROUP, STATE
+from torchrl_coda.modules.critics import TwinCritic, TwinCriticConfig
+from torchrl_coda.modules.ensemble import AgentMLP
 
-__all__ = ["MATD3Config", "MATD3", "TEAM_REWARD"]
+__all__ = ["MATD3Config", "MATD3", "TEAM_REWARD", "STATE_FORMAT"]
 
 TEAM_REWARD = "team_reward"  # ("next", TEAM_REWARD) [*B, 1]: agent 0's copy of the team reward
+STATE_FORMAT = 2  # 2: the batched tensor learner (1, TD3Loss over a MultiAgentMLP, is refused)
 
 
 @dataclass
@@ -58,39 +69,8 @@ class MATD3Config:
     batch_size: int = 256
 
 
-class _Actor(nn.Module):
-    """Per-agent MLP ``[*B, N, O] -> [*B, N, A]`` in ``[-1, 1]``.
-
-    ``state`` is accepted and ignored: ``TD3Loss`` builds the next-step critic input from the actor's
-    in_keys, so the actor module must list the critic's ``state`` input too.
-    """
-
-    def __init__(self, n_obs: int, n_act: int, n_agents: int, width: int):
-        super().__init__()
-        self.net = nn.Sequential(
-            MultiAgentMLP(n_obs, n_act, n_agents, centralized=False, share_params=False, depth=2,
-                          num_cells=width, activation_class=nn.ReLU),
-            nn.Tanh(),
-        )
-
-    def forward(self, observation: torch.Tensor, state: torch.Tensor | None = None) -> torch.Tensor:
-        return self.net(observation)
-
-
-class _CentralCritic(nn.Module):
-    """``Q(state [*B, S], joint action [*B, N, A]) -> [*B, 1]``."""
-
-    def __init__(self, n_state: int, n_joint_act: int, width: int):
-        super().__init__()
-        self.net = nn.Sequential(nn.Linear(n_state + n_joint_act, width), nn.ReLU(),
-                                 nn.Linear(width, width), nn.ReLU(), nn.Linear(width, 1))
-
-    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        return self.net(torch.cat([state, action.flatten(-2)], -1))
-
-
 class MATD3:
-    """MATD3 over TorchRL's ``TD3Loss`` with a centralised twin critic.
+    """MATD3 with per-agent actors and twin centralised critics, each batched (see the module docstring).
 
     Args:
         action_spec: the env's ``full_action_spec[GROUP, "action"]`` (bounded, ``[N, A]``).
@@ -102,26 +82,16 @@ class MATD3:
     def __init__(self, action_spec, n_obs: int, n_state: int, config: MATD3Config | None = None):
         self.config = config = config or MATD3Config()
         n_agents, n_act = action_spec.shape
-        self.actor = TensorDictModule(
-            _Actor(n_obs, n_act, n_agents, config.width),
-            in_keys=[(GROUP, "observation"), STATE], out_keys=[(GROUP, "action")],
-        )
-        critic = TensorDictModule(
-            _CentralCritic(n_state, n_agents * n_act, config.width),
-            in_keys=[STATE, (GROUP, "action")], out_keys=["state_action_value"],
-        )
-        self.loss = TD3Loss(
-            self.actor, critic, action_spec=action_spec, num_qvalue_nets=2, loss_function="l2",
-            policy_noise=config.policy_noise, noise_clip=config.noise_clip,
-        )
-        self.loss.set_keys(reward=TEAM_REWARD, action=(GROUP, "action"))
-        self.loss.make_value_estimator(gamma=config.gamma)
-        self.target_updater = SoftUpdate(self.loss, tau=config.tau)
-        self.opt_actor = torch.optim.Adam(self.loss.actor_network_params.flatten_keys().values(),
-                                          lr=config.lr_actor)
-        self.opt_critic = torch.optim.Adam(self.loss.qvalue_network_params.flatten_keys().values(),
-                                           lr=config.lr_critic)
+        width = (config.width, config.width)
+        self.actor_net = AgentMLP(n_agents, n_obs, n_act, width)
+        self.actor = TensorDictModule(self.actor_net, in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "action")])
+        self.critic = TwinCritic(TwinCriticConfig(n_state, n_agents, n_act, width, num_critics=2))
+        self.target_actor = copy.deepcopy(self.actor_net).requires_grad_(False)
+        self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        self.opt_actor = torch.optim.Adam(self.actor_net.parameters(), lr=config.lr_actor)
+        self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr=config.lr_critic)
         self.action_spec = action_spec
+        self.low, self.high = action_spec.space.low, action_spec.space.high
         self.updates = 0
 
     def policy(self, sigma: float | None = None) -> TensorDictSequential:
@@ -150,33 +120,57 @@ class MATD3:
         Returns:
             ``{"loss_qvalue": ..., "loss_actor": ... (when updated)}``.
         """
-        out = {}
-        loss_q, _ = self.loss.value_loss(batch)
+        c = self.config
+        obs, state, action = batch.get((GROUP, "observation")), batch.get(STATE), batch.get((GROUP, "action"))
+        reward = batch.get(("next", TEAM_REWARD)).reshape(-1)
+        terminated = batch.get(("next", "terminated")).reshape(-1)
+        noise = (torch.randn_like(action) * c.policy_noise).clamp(-c.noise_clip, c.noise_clip)  # target smoothing
+        with torch.no_grad():
+            next_action = torch.maximum(torch.minimum(self.target_actor(batch.get(("next", GROUP, "observation")))
+                                                      + noise, self.high), self.low)
+            next_q = self.target_critic.q(batch.get(("next", STATE)), next_action).min(0).values  # clipped double-Q
+            target = reward + c.gamma * (~terminated).to(reward.dtype) * next_q
+        loss_q = (self.critic.q(state, action) - target).pow(2).sum(0).mean()
         self.opt_critic.zero_grad(set_to_none=True)
         loss_q.backward()
         self.opt_critic.step()
-        out["loss_qvalue"] = float(loss_q.detach())
+        out = {"loss_qvalue": float(loss_q.detach())}
         self.updates += 1
-        if self.updates % self.config.policy_delay == 0:
-            loss_a, _ = self.loss.actor_loss(batch)
+        if self.updates % c.policy_delay == 0:
+            self.critic.requires_grad_(False)  # the actor loss moves the actors only
+            loss_a = -self.critic.q(state, self.actor_net(obs))[0].mean()
+            self.critic.requires_grad_(True)
             self.opt_actor.zero_grad(set_to_none=True)
-            self.opt_critic.zero_grad(set_to_none=True)
             loss_a.backward()
             self.opt_actor.step()
-            self.target_updater.step()
+            with torch.no_grad():  # soft target update of actors and critics
+                for target_net, net in ((self.target_actor, self.actor_net), (self.target_critic, self.critic)):
+                    torch._foreach_lerp_(list(target_net.parameters()), list(net.parameters()), c.tau)
             out["loss_actor"] = float(loss_a.detach())
         return out
 
     def actor_state_dict(self) -> dict[str, torch.Tensor]:
         """A detached copy of the actors' weights (a policy snapshot)."""
-        return {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
+        return {k: v.detach().clone() for k, v in self.actor_net.state_dict().items()}
+
+    def agent_state_dicts(self) -> list[dict[str, torch.Tensor]]:
+        """Each agent's actor as an ``nn.Sequential`` MLP state dict (the ``<uid>_actor_<i>.pt`` format)."""
+        return [self.actor_net.agent_state_dict(i) for i in range(self.actor_net.n_agents)]
 
     def state_dict(self) -> dict:
-        return {"loss": self.loss.state_dict(), "opt_actor": self.opt_actor.state_dict(),
-                "opt_critic": self.opt_critic.state_dict(), "updates": self.updates}
+        return {"format": STATE_FORMAT, "actor": self.actor_net.state_dict(), "critic": self.critic.state_dict(),
+                "target_actor": self.target_actor.state_dict(), "target_critic": self.target_critic.state_dict(),
+                "opt_actor": self.opt_actor.state_dict(), "opt_critic": self.opt_critic.state_dict(),
+                "updates": self.updates}
 
     def load_state_dict(self, state: dict) -> None:
-        self.loss.load_state_dict(state["loss"])
+        if state.get("format") != STATE_FORMAT:
+            raise ValueError("this checkpoint holds the MATD3 learner of an older version (TD3Loss over a "
+                             "MultiAgentMLP); it cannot be resumed: start the run afresh (--no-resume)")
+        self.actor_net.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        self.target_actor.load_state_dict(state["target_actor"])
+        self.target_critic.load_state_dict(state["target_critic"])
         self.opt_actor.load_state_dict(state["opt_actor"])
         self.opt_critic.load_state_dict(state["opt_critic"])
         self.updates = int(state["updates"])

@@ -79,7 +79,7 @@ def _train(cfg: CollectConfig, state: dict | None, ckpt: Path, log) -> dict | No
         np.random.seed(cfg.seed)
         random.seed(cfg.seed)
     learner = MATD3(spec, n_obs, n_state, cfg.learner)
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.total_steps), batch_size=cfg.learner.batch_size)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.total_steps))  # batches: train_on_buffer
     if state is None:
         state = {"step": 0, "episode_seed": 0, "snapshots": [], "wall_s": 0.0}
         state["snapshots"].append(dict(step=0, **eval_snapshot(cfg, learner)))
@@ -106,9 +106,7 @@ def _train(cfg: CollectConfig, state: dict | None, ckpt: Path, log) -> dict | No
             bar.update(batch.numel())
             if state["step"] > cfg.random_steps:
                 debt += cfg.updates_per_step * batch.numel()
-                while debt >= 1:
-                    learner.update(rb.sample())
-                    debt -= 1
+                debt -= train_on_buffer(learner, rb, int(debt))
             if state["step"] % cfg.eval_every == 0:
                 snap = dict(step=state["step"], **eval_snapshot(cfg, learner))
                 state["snapshots"].append(snap)
@@ -129,6 +127,23 @@ def _train(cfg: CollectConfig, state: dict | None, ckpt: Path, log) -> dict | No
     state["phase"] = "datasets"
     atomic_save(state, ckpt)
     return state
+
+
+def train_on_buffer(learner: MATD3, rb, n: int) -> int:
+    """``n`` MATD3 updates on batches of ``learner.config.batch_size`` rows drawn uniformly (with
+    replacement) from ``rb``; returns ``n``.
+
+    The ``n`` batches are drawn in one call (``n × batch_size`` rows, then split): the same
+    distribution as ``n`` calls of ``rb.sample()`` on the buffer as it is now, at a fraction of the
+    per-call cost of a TorchRL sample.
+    """
+    if n <= 0:
+        return 0
+    size = learner.config.batch_size
+    batches = rb.sample(n * size).reshape(n, size)
+    for i in range(n):
+        learner.update(batches[i])
+    return n
 
 
 def _cut_last_episode(rb) -> None:

@@ -88,7 +88,7 @@ def write_datasets(cfg: CollectConfig, state: dict, log) -> dict[str, dict]:
     chosen = select_snapshots(cfg, state["snapshots"])
     for k, (uid, snap) in enumerate(chosen.items()):
         seed = cfg.seed * 1000 + 1001 + k
-        learner.actor.load_state_dict(snap["actor"])
+        learner.actor_net.load_state_dict(snap["actor"])
         env = make_env(cfg, seed=seed)
         torch.manual_seed(seed)
         with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
@@ -99,9 +99,10 @@ def write_datasets(cfg: CollectConfig, state: dict, log) -> dict[str, dict]:
                         "dimension, clipped to [-1, 1]",
               snapshot={"train_step": snap["step"], "eval_return": snap["eval_return"],
                         "eval_returns": snap["eval_returns"], "target": snap["target"],
-                        "policy_file": f"policies/{uid}_actor.pt"},
+                        "policy_file": f"policies/{uid}_actor_<i>.pt (agent i)"},
               noise_sigma=cfg.noise_sigma, seed=seed)
-        torch.save(snap["actor"], out / "policies" / f"{uid}_actor.pt")
+        for i, agent in enumerate(learner.agent_state_dicts()):  # the format load_behaviour_actors reads
+            torch.save(agent, out / "policies" / f"{uid}_actor_{i}.pt")
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(cfg.total_steps))
     rb.load_state_dict(state["buffer"])
     data = rb._storage._storage[: len(rb._storage)]

@@ -138,7 +138,7 @@ def fit_data(cfg, data=None):
     flat = data.storage.get(torch.arange(len(data)))
     if cfg.diffusion_held_out_episodes == 0:
         return flat, None
-    return held_out_split(flat, cfg.diffusion_held_out_episodes)
+    return held_out_split(flat, cfg.diffusion_held_out_episodes, min_length=cfg.seq_len + 1)
 
 
 def _observation_index(cfg):
