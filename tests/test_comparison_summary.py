@@ -57,25 +57,28 @@ def runs(tmp_path):
         _run(tmp_path, "maddpg_bc-coda-auto", seed, 110.0 + 2 * seed, "auto",
              [_refresh(1.0, 0.2, -1.0), _refresh(3.0, 0.3, -0.5)])
         _run(tmp_path, "maddpg_bc-coda-0.6", seed, 90.0, "0.6", [_refresh(0.6, 0.2, -2.0)])
+        _run(tmp_path, "maddpg_bc-diffusion", seed, 95.0, "0.6", [_refresh(None, 0.2, -3.0)])  # unguided: λ None
     return tmp_path
 
 
 def test_lambda_arms_are_summarised_apart_with_paired_differences(runs):
     summary = summarise(collect_runs(runs), q_reference=False)
     methods = summary["Replay"]["methods"]
-    assert set(methods) == {"maddpg_bc-none", "maddpg_bc-coda-auto", "maddpg_bc-coda-0.6"}
+    assert set(methods) == {"maddpg_bc-none", "maddpg_bc-diffusion", "maddpg_bc-coda-auto", "maddpg_bc-coda-0.6"}
+    assert methods["maddpg_bc-diffusion"]["diagnostics"]["chosen_guidance_scales"] == []
     assert methods["maddpg_bc-coda-auto"]["mean"] == pytest.approx(112.0)
     assert methods["maddpg_bc-coda-0.6"]["mean"] == pytest.approx(90.0)
     assert methods["maddpg_bc-coda-auto"]["label"] == arm_label("maddpg_bc-coda-auto") == "+ CODA (λ auto)"
     d = methods["maddpg_bc-coda-auto"]["diagnostics"]
     assert d["pool_realism"]["state_error"] == pytest.approx(0.25) and d["chosen_guidance_scales"] == [1.0, 3.0] * 3
     paired = {(p["a"], p["b"]): p for p in summary["Replay"]["paired"]}
-    assert set(paired) == {("maddpg_bc-coda-auto", "maddpg_bc-none"), ("maddpg_bc-coda-auto", "maddpg_bc-coda-0.6")}
+    assert set(paired) == {("maddpg_bc-coda-auto", "maddpg_bc-none"), ("maddpg_bc-coda-auto", "maddpg_bc-coda-0.6"),
+                           ("maddpg_bc-diffusion", "maddpg_bc-none"), ("maddpg_bc-coda-auto", "maddpg_bc-diffusion")}
     auto_none = paired[("maddpg_bc-coda-auto", "maddpg_bc-none")]
     assert auto_none["differences"] == [10.0, 11.0, 12.0] and auto_none["n"] == 3
     assert auto_none["ci_low"] == pytest.approx(11.0 - 4.3027 * 1 / math.sqrt(3), abs=1e-3)
     t = summary["Replay"]["time"]
-    assert t["runs"] == 9 and t["run_hours"] == pytest.approx(9 * 113.0 / 3600)
+    assert t["runs"] == 12 and t["run_hours"] == pytest.approx(12 * 113.0 / 3600)
     assert "+ CODA (λ auto) − MADDPG+BC | 3 | 11.0 ± 0.6 |" in paired_table(summary)
     table = realism_table(summary)
     assert "| Replay | + CODA (λ = 0.6) | 90.0 ± 0.0 | 0.6 | 0.200 | 0.100 | 0.000 | -2.00 / -3.00 | 25% |" in table

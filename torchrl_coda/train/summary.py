@@ -282,7 +282,7 @@ def _time_of(rs: Sequence[dict]) -> dict:
 
 
 def _refresh_values(rs, key):
-    return [e[key] for r in rs for e in r.get("refreshes", []) if key in e]
+    return [e[key] for r in rs for e in r.get("refreshes", []) if e.get(key) is not None]  # (unguided: None)
 
 
 def _pool_realism_mean(rs, key):
