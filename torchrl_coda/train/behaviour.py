@@ -14,8 +14,8 @@ datasets' recipe):
 
 Only ``terminated`` stops bootstrapping: time-limit truncations bootstrap. The update is written on
 tensors (no ``vmap``, no per-agent loop): it was TorchRL's ``TD3Loss`` over a ``MultiAgentMLP``
-before, the same computation, whose per-call overhead made four agents train at a sixth of the
-env's speed (``benchmarks/collect_steps.py``).
+before, the same FLOPs per update with more per-call overhead (``benchmarks/collect_steps.py``
+times both).
 
 Shapes: ``("agent", "observation") [*B, N, O]``, ``state [*B, S]``, ``("agent", "action") [*B, N, A]``.
 """
