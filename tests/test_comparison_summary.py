@@ -45,9 +45,12 @@ def _run(root, arm, seed, final, scale="0.6", refreshes=()):
     (folder / "summary.json").write_text(json.dumps(s))
 
 
-def _refresh(scale, state, logp):
-    return {"step": 0, "pool_logp": logp, "stale_pool_logp": logp - 1.0, "guidance_scale": scale,
-            "pool_realism": {"state_error": state, "reward_error_rel": state / 2, "observation_mismatch": 0.0}}
+def _refresh(scale, state, logp, stale=True):
+    r = {"step": 0, "pool_logp": logp, "guidance_scale": scale,
+         "pool_realism": {"state_error": state, "reward_error_rel": state / 2, "observation_mismatch": 0.0}}
+    if stale:
+        r["stale_pool_logp"] = logp - 1.0
+    return r
 
 
 @pytest.fixture
@@ -56,7 +59,8 @@ def runs(tmp_path):
         _run(tmp_path, "maddpg_bc-none", seed, 100.0 + seed)
         _run(tmp_path, "maddpg_bc-coda-auto", seed, 110.0 + 2 * seed, "auto",
              [_refresh(1.0, 0.2, -1.0), _refresh(3.0, 0.3, -0.5)])
-        _run(tmp_path, "maddpg_bc-coda-0.6", seed, 90.0, "0.6", [_refresh(0.6, 0.2, -2.0)])
+        _run(tmp_path, "maddpg_bc-coda-0.6", seed, 90.0, "0.6",  # the first pool has no previous one
+             [_refresh(0.6, 0.2, -9.0, stale=False), _refresh(0.6, 0.2, -2.0)])
         _run(tmp_path, "maddpg_bc-diffusion", seed, 95.0, "0.6", [_refresh(None, 0.2, -3.0)])  # unguided: λ None
     return tmp_path
 
@@ -81,7 +85,12 @@ def test_lambda_arms_are_summarised_apart_with_paired_differences(runs):
     assert t["runs"] == 12 and t["run_hours"] == pytest.approx(12 * 113.0 / 3600)
     assert "+ CODA (λ auto) − MADDPG+BC | 3 | 11.0 ± 0.6 |" in paired_table(summary)
     table = realism_table(summary)
-    assert "| Replay | + CODA (λ = 0.6) | 90.0 ± 0.0 | 0.6 | 0.200 | 0.100 | 0.000 | -2.00 / -3.00 | 25% |" in table
+    # fresh and stale over the same refreshes: the first pool (-9, no stale) is left out of both
+    d06 = methods["maddpg_bc-coda-0.6"]["diagnostics"]
+    assert d06["pool_logp"] == pytest.approx(-5.5) and d06["fresh_pool_logp"] == pytest.approx(-2.0)
+    assert d06["stale_minus_fresh_logp"] == pytest.approx(-1.0) and d06["stale_above_fresh_fraction"] == 0.0
+    assert ("| Replay | + CODA (λ = 0.6) | 90.0 ± 0.0 | 0.6 | 0.200 | 0.100 | 0.000 | -2.000 / -3.000 | "
+            "-1.0000 (0%) | 25% |") in table
     assert "1–3 (median 3)" in table  # the adaptive arm's λ over its refreshes
 
 

@@ -212,7 +212,7 @@ def summarise(runs: Sequence[dict], at: int | None = None, q_reference: bool = T
                 "q_data": _tail_mean_all(rs, "q_data"),
                 "q_policy": _tail_mean_all(rs, "q_policy"),
                 "pool_logp": _refresh_mean(rs, "pool_logp"),
-                "stale_pool_logp": _refresh_mean(rs, "stale_pool_logp"),
+                **_fresh_and_stale(rs),
                 "real_logp": _refresh_mean(rs, "real_logp"),
                 "guidance_scales": sorted({str(r["config"]["guidance_scale"]) for r in rs}),
                 "chosen_guidance_scales": _refresh_values(rs, "guidance_scale"),
@@ -294,6 +294,21 @@ def _pool_realism_mean(rs, key):
 def _tail_mean_all(rs, key):
     vals = [v for v in (_tail_mean(r["history"], key) for r in rs) if v is not None]
     return sum(vals) / len(vals) if vals else None
+
+
+def _fresh_and_stale(rs) -> dict:
+    """The pools' on-policy log-likelihood fresh and stale over the same refreshes: those with a previous
+    pool (the first refresh, at update 0, has none, and its fresh pool scores far lower under the
+    untrained policy), and their paired difference ``stale − fresh`` (both scored by the same policy)."""
+    pairs = [(e["pool_logp"], e["stale_pool_logp"]) for r in rs for e in r.get("refreshes", [])
+             if e.get("pool_logp") is not None and e.get("stale_pool_logp") is not None]
+    if not pairs:
+        return {"fresh_pool_logp": None, "stale_pool_logp": None, "stale_minus_fresh_logp": None,
+                "stale_above_fresh_fraction": None}
+    n = len(pairs)
+    return {"fresh_pool_logp": sum(f for f, _ in pairs) / n, "stale_pool_logp": sum(s for _, s in pairs) / n,
+            "stale_minus_fresh_logp": sum(s - f for f, s in pairs) / n,
+            "stale_above_fresh_fraction": sum(s > f for f, s in pairs) / n}
 
 
 def _refresh_mean(rs, key):

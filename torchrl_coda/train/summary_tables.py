@@ -65,10 +65,11 @@ def _scales(g: dict) -> str:
 def realism_table(summary: dict, order: Sequence[str] = ARM_ORDER) -> str:
     """One row per (dataset, arm with synthetic data): return, λ used at the refreshes, the pools' realism
     (state and reward error of the one-step re-simulation, observation mismatch; mean over refreshes
-    and seeds), the pools' on-policy log-likelihood fresh and one refresh later (stale), and the
-    fraction of training time spent generating."""
+    and seeds), the pools' on-policy log-likelihood fresh and stale at the same refreshes with their
+    paired difference, and the fraction of training time spent generating."""
     head = ["dataset", "arm", "return (% of dataset)", "λ at refreshes", "pool state error (std)",
-            "pool reward error", "pool obs mismatch", "pool logp fresh / stale", "generation / train"]
+            "pool reward error", "pool obs mismatch", "pool logp fresh / stale", "stale − fresh (stale higher)",
+            "generation / train"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for ds in datasets_of(summary):
         e = summary[ds]
@@ -83,9 +84,16 @@ def realism_table(summary: dict, order: Sequence[str] = ARM_ORDER) -> str:
             lines.append("| " + " | ".join([
                 ds, g["label"], ret, _scales(g), _num(r.get("state_error")), _num(r.get("reward_error_rel")),
                 _num(r.get("observation_mismatch")),
-                f"{_num(d.get('pool_logp'), '{:.2f}')} / {_num(d.get('stale_pool_logp'), '{:.2f}')}",
+                f"{_num(d.get('fresh_pool_logp'), '{:.3f}')} / {_num(d.get('stale_pool_logp'), '{:.3f}')}",
+                _stale_minus_fresh(d),
                 _num(g["seconds_mean"].get("generation_fraction_of_train"), "{:.0%}")]) + " |")
     return "\n".join(lines)
+
+
+def _stale_minus_fresh(d: dict) -> str:
+    if d.get("stale_minus_fresh_logp") is None:
+        return "–"
+    return f"{d['stale_minus_fresh_logp']:+.4f} ({d['stale_above_fresh_fraction']:.0%})"
 
 
 def paired_table(summary: dict) -> str:
@@ -128,7 +136,9 @@ def results_page(summary: dict, command: str, figures: Sequence[str] = (), title
              "Mean over every refresh of every seed. State and reward error: one-step MuJoCo re-simulation of "
              "the pool's windows, in units of the data's per-dimension std and of the reward std "
              "(`torchrl_coda.realism`). Log-likelihood: nats per action entry under the current policy, of "
-             "the pool just made (fresh) and of the previous pool at the same moment (stale).", "",
+             "the pool just made (fresh) and of the previous pool at the same moment (stale), over the refreshes "
+             "that have both (the first, at update 0, has no previous pool); stale − fresh is their paired "
+             "difference, with the fraction of refreshes where the stale pool scores higher.", "",
              realism_table(summary), ""]
     if figures:
         lines += ["## Figures", ""] + [f"![{Path(f).stem}]({f})" for f in figures] + [""]
