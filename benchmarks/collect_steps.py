@@ -8,7 +8,8 @@ the ``Collector`` steps the env with the MATD3 actors plus exploration noise (ba
 the batch goes to the replay buffer, and one MATD3 update (batch 256, width 128) runs per env step.
 Two learners run the same loop, in the same process, one torch thread:
 
-* ``current``  - :class:`torchrl_coda.train.behaviour.MATD3` (agents and critics batched, tensor update);
+* ``current``  - :class:`torchrl_coda.train.behaviour.MATD3` (agents and critics batched, tensor update,
+  fused Adam, ``Q_1`` alone in the actor loss, actors and exploration noise in one policy module);
 * ``baseline`` - the MATD3 of commit ``--baseline`` (default e011078: TorchRL's ``TD3Loss`` over a
   ``MultiAgentMLP``), read from git (``git show``); skipped with a note outside a git checkout.
 
@@ -16,7 +17,9 @@ Each learner first fills its buffer with ``--random`` uniform-random steps, then
 of ``--steps`` training steps alternate between the learners (the order flips every repeat), with a
 float32 matmul loop measuring the machine's rate between them. The JSON keeps every repeat, the
 FLOPs of one update (``FlopCounterMode``) and its floor at the measured rate, the env alone
-(random actions, no update) and the targets (>= 150 steps/s for 4Ant, >= 250 for 2HalfCheetah).
+(random actions, no update), the split of a training step (``collect_ms_per_step``: the collector
+with the learner's exploration policy and the buffer writes, no update; ``update_ms``: one update) and
+the targets (>= 150 steps/s for 4Ant, >= 250 for 2HalfCheetah).
 """
 
 from __future__ import annotations
@@ -121,16 +124,38 @@ class Loop:
         t0, done = time.perf_counter(), 0
         while done < steps:
             n = self._extend(next(self.it))
-            train_on_buffer(self.learner, self.rb, n)  # the generator's own step (one update per env step)
+            if hasattr(self.learner, "update_batches"):
+                train_on_buffer(self.learner, self.rb, n)  # the generator's own step (one update per env step)
+            else:  # the baseline commit's train_on_buffer: one sample, then update() per batch
+                size = self.learner.config.batch_size
+                batches = self.rb.sample(n * size).reshape(n, size)
+                for i in range(n):
+                    self.learner.update(batches[i])
             done += n
         return done / (time.perf_counter() - t0)
 
+    def split(self, steps: int) -> dict:
+        """Where a training step's time goes: the collector with the policy alone (no update), and one update."""
+        t0, done = time.perf_counter(), 0
+        while done < steps:
+            done += self._extend(next(self.it))
+        collect_ms = 1e3 * (time.perf_counter() - t0) / done
+        size = self.learner.config.batch_size
+        batches = self.rb.sample(steps * size).reshape(steps, size)
+        t0 = time.perf_counter()
+        for i in range(steps):
+            self.learner.update(batches[i])
+        return {"collect_ms_per_step": collect_ms, "update_ms": 1e3 * (time.perf_counter() - t0) / steps}
+
     def update_flops(self) -> int:
+        """FLOPs of one update, averaged over a ``policy_delay`` cycle (critic updates and one actor update)."""
+        delay = self.learner.config.policy_delay
         counter = FlopCounterMode(display=False)
         counter.mod_tracker = _GlobalOnly()  # (TorchRL losses hold TensorDictParams, which its tracker refuses)
         with counter:
-            self.learner.update(self.rb.sample(self.learner.config.batch_size))
-        return int(counter.get_total_flops())
+            for _ in range(delay):
+                self.learner.update(self.rb.sample(self.learner.config.batch_size))
+        return int(counter.get_total_flops()) // delay
 
     def close(self):
         self.collector.shutdown()
@@ -182,13 +207,14 @@ def main(argv=None) -> dict:
                 rates[k].append(loops[k].train(a.steps))
                 print(f"{name} {k}: {rates[k][-1]:.0f} steps/s", flush=True)
         flops = {k: loop.update_flops() for k, loop in loops.items()}
+        splits = {k: loop.split(a.steps // 2) for k, loop in loops.items()}
         rate = statistics.median(matmul)
         entry = {"steps_per_repeat": a.steps, "matmul_rates": matmul, "median_matmul_rate": rate,
                  "env_only_steps_per_s": env_only(name, a.steps)}
         for k in loops:
             med = statistics.median(rates[k])
             entry[k] = {"steps_per_s": rates[k], "median_steps_per_s": med, "update_flops": flops[k],
-                        "update_floor_ms": 1e3 * flops[k] / rate, "ms_per_step": 1e3 / med}
+                        "update_floor_ms": 1e3 * flops[k] / rate, "ms_per_step": 1e3 / med, **splits[k]}
             loops[k].close()
         if "baseline" in entry:
             entry["speedup_current_over_baseline"] = entry["current"]["median_steps_per_s"] / entry["baseline"]["median_steps_per_s"]

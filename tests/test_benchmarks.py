@@ -102,6 +102,8 @@ def test_collect_steps_benchmark_quick(tmp_path):
     e = r["results"]["2halfcheetah"]
     assert e["target_steps_per_s"] == 250.0 and e["env_only_steps_per_s"] > 0
     assert len(e["current"]["steps_per_s"]) == 1 and e["current"]["median_steps_per_s"] > 0
-    if r["baseline_commit"] is not None:  # a git checkout: today's learner beside the old one, same FLOPs
-        assert e["baseline"]["update_flops"] == e["current"]["update_flops"] > 0
+    assert e["current"]["collect_ms_per_step"] > 0 and e["current"]["update_ms"] > 0
+    if r["baseline_commit"] is not None:  # a git checkout: today's learner beside the old one
+        # the same TD3 update, less the second critic in the actor loss (TD3's actor loss reads Q_1 only)
+        assert 0.8 * e["baseline"]["update_flops"] < e["current"]["update_flops"] < e["baseline"]["update_flops"]
         assert e["speedup_current_over_baseline"] > 0

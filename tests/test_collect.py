@@ -131,3 +131,23 @@ def test_snapshot_selection_rule():
                              checkpoint_every=10, poor_target=-40.0, medium_target=650.0)
     pick = select_snapshots(absolute, snaps)
     assert (pick["Poor"]["step"], pick["Medium"]["step"]) == (10, 50)
+
+
+def test_replay_selection_every_kth_or_an_exact_count():
+    from torchrl_coda.train.collect_datasets import replay_episodes
+
+    def cfg(**kw):
+        return CollectConfig(out="unused", frames_per_batch=10, total_steps=50, eval_every=10, checkpoint_every=10, **kw)
+
+    # 2HalfCheetah's recipe: 800 episodes, every 8th = 100 episodes; the exact count picks the same ones
+    every_8th = replay_episodes(800, cfg(replay_every=8))
+    assert every_8th.tolist() == list(range(7, 800, 8))
+    assert torch.equal(replay_episodes(800, cfg(replay_episodes=100)), every_8th)
+    # Ant: an episode count not known in advance (early ends) still gives exactly 100, the last one included
+    kept = replay_episodes(437, cfg(replay_episodes=100)).tolist()
+    assert len(kept) == len(set(kept)) == 100 and kept == sorted(kept) and kept[0] >= 0 and kept[-1] == 436
+    assert max(np.diff(kept)) - min(np.diff(kept)) <= 1  # evenly spaced
+    with pytest.raises(ValueError, match="replay_episodes=100, but the run has only 60 complete training episodes"):
+        replay_episodes(60, cfg(replay_episodes=100))
+    with pytest.raises(ValueError, match="replay_every and replay_episodes must be >= 1"):
+        cfg(replay_episodes=0)

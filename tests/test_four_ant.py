@@ -10,6 +10,8 @@ the real env, and the layout errors for a 4-agent vault given to 2-agent parts.
 
 import functools
 import json
+import math
+import re
 
 import pytest
 import torch
@@ -96,8 +98,10 @@ def test_coda_run_with_four_agents_fits_samples_judges_and_evaluates(vault, tmp_
     assert real["state_error"] < 1e-3 and real["observation_mismatch"] == 0.0
     # the synthetic pools: made at steps 0 and 150, each judged by Ant's physics
     assert [r["step"] for r in s["refreshes"]] == [0, 150]
-    for r in s["refreshes"]:
-        assert r["pool_realism"]["state_error"] > 0 and r["pool_realism"]["observation_mismatch"] < 1e-5
+    for r in s["refreshes"]:  # a 4-step model's windows break Ant's physics, and the judge sees it (in std units)
+        pool = r["pool_realism"]
+        assert math.isfinite(pool["state_error"]) and pool["state_error"] > max(0.05, 100 * real["state_error"])
+        assert math.isfinite(pool["reward_error_rel"]) and pool["observation_mismatch"] < 1e-5
     assert all(torch.isfinite(torch.tensor(h["loss_qvalue"])) for h in s["history"])
 
 
@@ -118,7 +122,10 @@ def test_a_four_agent_vault_given_to_two_agent_parts_is_a_layout_error(vault, tm
     torch.manual_seed(0)
     model = TrajectoryDiffusion.from_data(two.rollout(60, break_when_any_done=False),
                                           DiffusionConfig(horizon=5, batch_size=8))
-    with pytest.raises((ValueError, KeyError), match=r"agent.*observation|\[4, 42\]|shape"):
+    with pytest.raises(ValueError, match=re.escape(
+            "field ('agent', 'observation') has per-step shape [4, 42], the layout expects [2, 12] "
+            "(n_agents=2, obs_dim=12, action_dim=3, state_dim=17); the data have 4 agents, the model 2;")):
         model.prepare_data(td)
-    with pytest.raises(ValueError, match="observation"):
+    with pytest.raises(ValueError, match=re.escape(
+            "field ('agent', 'observation') has per-step shape (4, 42), the env spec says (2, 12)")):
         train_mamujoco(_run_cfg(root, tmp_path, scenario="2halfcheetah", method="none"), progress=False)

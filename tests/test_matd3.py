@@ -125,3 +125,22 @@ def test_state_dict_round_trip_and_old_checkpoints_refused():
     assert b.update(_batch()) == la and b.updates == a.updates == 4
     with pytest.raises(ValueError, match="older version"):
         b.load_state_dict({"loss": {}, "opt_actor": {}, "opt_critic": {}, "updates": 0})
+
+
+def test_exploration_policy_adds_clipped_noise_only_under_random_exploration():
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    torch.manual_seed(0)
+    learner = MATD3(_spec(), O, S, MATD3Config(width=8))
+    td = TensorDict({"agent": {"observation": torch.randn(2000, N, O)}}, batch_size=[2000])
+    mean = learner.actor_net(td["agent", "observation"]).detach()
+    with torch.no_grad():
+        with set_exploration_type(ExplorationType.DETERMINISTIC):
+            assert torch.equal(learner.policy()(td.clone())["agent", "action"], mean)
+        with set_exploration_type(ExplorationType.RANDOM):
+            noisy = learner.policy(sigma=0.3)(td.clone())["agent", "action"]
+            wide = learner.policy(sigma=5.0)(td.clone())["agent", "action"]
+    inside = (mean + 0.9 < 1) & (mean - 0.9 > -1)  # far enough from the bounds that clipping is rare
+    assert (noisy - mean)[inside].std().item() == pytest.approx(0.3, rel=0.05)
+    assert (noisy - mean)[inside].mean().abs().item() < 0.02
+    assert wide.abs().max() <= 1 and (wide.abs() == 1).float().mean() > 0.5  # clipped to the action bounds

@@ -255,6 +255,22 @@ def _make_parallel_env(config: MaMuJoCoConfig):
     return env
 
 
+class _PettingZooWrapper(PettingZooWrapper):
+    """TorchRL's ``PettingZooWrapper`` with the PettingZoo env's ``agents`` and ``state()`` forwarded.
+
+    The wrapper reads ``self.agents`` (the live agents) and calls ``self.state()`` (the global state) on
+    every step; neither is an attribute of the wrapper, so each went through ``EnvBase.__getattr__``,
+    which lists the class's attributes (``dir``) twice before forwarding to the PettingZoo env.
+    """
+
+    @property
+    def agents(self):
+        return self._env.agents
+
+    def state(self):
+        return self._env.state()
+
+
 def make_mamujoco_env(
     scenario: str = "HalfCheetah",
     agent_conf: str = "2x3",
@@ -294,7 +310,7 @@ def make_mamujoco_env(
     penv = _make_parallel_env(config)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=".*PettingZoo in TorchRL is tested.*")
-        base = PettingZooWrapper(
+        base = _PettingZooWrapper(
             penv,
             return_state=True,
             group_map={GROUP: list(penv.possible_agents)},

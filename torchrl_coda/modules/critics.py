@@ -182,13 +182,16 @@ class TwinCritic(TensorDictModuleBase):
         self.in_keys = [STATE, ACTION_KEY]
         self.out_keys = [VALUE_KEY]
 
-    def q(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """``[K, *B]`` values of ``state [*B, S]`` and joint ``action [*B, N, A]``."""
+    def q(self, state: torch.Tensor, action: torch.Tensor, first: int | None = None) -> torch.Tensor:
+        """``[K, *B]`` values of ``state [*B, S]`` and joint ``action [*B, N, A]``.
+
+        ``first=k`` evaluates only critics ``1..k`` (``[k, *B]``): TD3's actor loss needs ``Q_1`` alone.
+        """
         lead = state.shape[:-1]
         x = torch.cat([state, action.flatten(-2)], -1).reshape(-1, self.layers[0].weight.shape[1])
         for layer in self.layers[:-1]:
-            x = torch.relu(layer(x))
-        return self.layers[-1](x).reshape(self.config.num_critics, *lead)
+            x = torch.relu_(layer(x, first))  # (in place: the layer output is not needed for its backward)
+        return self.layers[-1](x, first).reshape(self.config.num_critics if first is None else first, *lead)
 
     def forward(self, tensordict):
         q = self.q(tensordict.get(STATE), tensordict.get(ACTION_KEY))  # [K, *B]

@@ -31,12 +31,14 @@ class EnsembleLinear(nn.Module):
         self.weight = nn.Parameter(torch.empty(k, in_features, out_features).uniform_(-bound, bound))
         self.bias = nn.Parameter(torch.empty(k, 1, out_features).uniform_(-bound, bound))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, first: int | None = None) -> torch.Tensor:
+        """``[K, M, I]`` (or a shared ``[M, I]``) to ``[K, M, O]``; ``first=k``: the first k networks only."""
+        weight, bias = (self.weight, self.bias) if first is None else (self.weight[:first], self.bias[:first])
         if x.dim() == 2:  # [M, I] shared by all networks: one [M, I] @ [I, K*O] matmul
-            k, i, o = self.weight.shape
-            w = self.weight.permute(1, 0, 2).reshape(i, k * o)
-            return (x @ w).reshape(-1, k, o).transpose(0, 1) + self.bias
-        return torch.baddbmm(self.bias, x, self.weight)
+            k, i, o = weight.shape
+            w = weight.permute(1, 0, 2).reshape(i, k * o)
+            return (x @ w).reshape(-1, k, o).transpose(0, 1) + bias
+        return torch.baddbmm(bias, x, weight)
 
 
 class AgentMLP(nn.Module):
@@ -68,7 +70,7 @@ class AgentMLP(nn.Module):
         lead, n = x.shape[:-2], self.n_agents
         h = x.reshape(-1, n, x.shape[-1]).transpose(0, 1)  # [N, M, I]: the agents are the ensemble
         for layer in self.layers[:-1]:
-            h = torch.relu(layer(h))
+            h = torch.relu_(layer(h))  # (in place: the layer output is not needed for its backward)
         h = torch.tanh(self.layers[-1](h))
         return h.transpose(0, 1).reshape(*lead, n, h.shape[-1])
 

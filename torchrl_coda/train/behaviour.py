@@ -27,16 +27,19 @@ from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModule, TensorDictSequential
-from torchrl.modules import AdditiveGaussianModule
+from tensordict.nn import TensorDictModule
+from torch import nn
+from torchrl.envs.utils import ExplorationType, exploration_type
 
 from torchrl_coda.data.keys import GROUP, STATE
 from torchrl_coda.modules.critics import TwinCritic, TwinCriticConfig
 from torchrl_coda.modules.ensemble import AgentMLP
 
-__all__ = ["MATD3Config", "MATD3", "TEAM_REWARD", "STATE_FORMAT"]
+__all__ = ["MATD3Config", "MATD3", "TEAM_REWARD", "STATE_FORMAT", "UPDATE_KEYS"]
 
 TEAM_REWARD = "team_reward"  # ("next", TEAM_REWARD) [*B, 1]: agent 0's copy of the team reward
+UPDATE_KEYS = ((GROUP, "observation"), STATE, (GROUP, "action"), ("next", TEAM_REWARD), ("next", "terminated"),
+               ("next", GROUP, "observation"), ("next", STATE))  # what one update reads, in update_tensors' order
 STATE_FORMAT = 2  # 2: the batched tensor learner (1, TD3Loss over a MultiAgentMLP, is refused)
 
 
@@ -69,6 +72,20 @@ class MATD3Config:
     batch_size: int = 256
 
 
+class _NoisyActor(nn.Module):
+    """``clip(actor(o) + N(0, sigma²), low, high)`` under ``ExplorationType.RANDOM``, ``actor(o)`` otherwise."""
+
+    def __init__(self, actor: nn.Module, sigma: float, low: torch.Tensor, high: torch.Tensor):
+        super().__init__()
+        self.actor, self.sigma, self.low, self.high = actor, sigma, low, high
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        action = self.actor(obs)
+        if exploration_type() in (ExplorationType.RANDOM, None):
+            action = torch.maximum(torch.minimum(action + self.sigma * torch.randn_like(action), self.high), self.low)
+        return action
+
+
 class MATD3:
     """MATD3 with per-agent actors and twin centralised critics, each batched (see the module docstring).
 
@@ -88,22 +105,27 @@ class MATD3:
         self.critic = TwinCritic(TwinCriticConfig(n_state, n_agents, n_act, width, num_critics=2))
         self.target_actor = copy.deepcopy(self.actor_net).requires_grad_(False)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
-        self.opt_actor = torch.optim.Adam(self.actor_net.parameters(), lr=config.lr_actor)
-        self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr=config.lr_critic)
+        # fused: one kernel per step for all parameters (the same Adam; the per-tensor loop cost a tenth of an update)
+        self.opt_actor = torch.optim.Adam(self.actor_net.parameters(), lr=config.lr_actor, fused=True)
+        self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr=config.lr_critic, fused=True)
+        self._actor_params = list(self.actor_net.parameters())
+        self._online_params = self._actor_params + list(self.critic.parameters())
+        self._target_params = list(self.target_actor.parameters()) + list(self.target_critic.parameters())
         self.action_spec = action_spec
         self.low, self.high = action_spec.space.low, action_spec.space.high
         self.updates = 0
 
-    def policy(self, sigma: float | None = None) -> TensorDictSequential:
-        """The actors followed by clipped Gaussian noise ``N(0, sigma²)`` (``None``: exploration σ).
+    def policy(self, sigma: float | None = None) -> TensorDictModule:
+        """The actors with clipped Gaussian exploration noise ``clip(μ(o) + N(0, sigma²), low, high)``
+        (``None``: the exploration σ).
 
-        The noise is active under ``ExplorationType.RANDOM`` (the default) and off under
-        ``DETERMINISTIC``.
+        The noise is drawn under ``ExplorationType.RANDOM`` (a collector's default) and off under
+        ``DETERMINISTIC``, as TorchRL's ``AdditiveGaussianModule`` does; here it is one module with the
+        actors, because the collector calls the policy on every env step.
         """
         sigma = self.config.exploration_sigma if sigma is None else sigma
-        noise = AdditiveGaussianModule(spec=self.action_spec, sigma_init=sigma, sigma_end=sigma,
-                                       annealing_num_steps=1, action_key=(GROUP, "action"), safe=True)
-        return TensorDictSequential(self.actor, noise)
+        return TensorDictModule(_NoisyActor(self.actor_net, sigma, self.low, self.high),
+                                in_keys=[(GROUP, "observation")], out_keys=[(GROUP, "action")])
 
     @staticmethod
     def prepare(batch: TensorDictBase) -> TensorDictBase:
@@ -120,15 +142,23 @@ class MATD3:
         Returns:
             ``{"loss_qvalue": ..., "loss_actor": ... (when updated)}``.
         """
+        return self.update_tensors(*(batch.get(k) for k in UPDATE_KEYS))
+
+    def update_batches(self, batches: TensorDictBase) -> None:
+        """``n`` updates, one per row of ``batches [n, B]`` (the tensors are read out once)."""
+        fields = [batches.get(k) for k in UPDATE_KEYS]
+        for i in range(batches.shape[0]):
+            self.update_tensors(*(f[i] for f in fields))
+
+    def update_tensors(self, obs, state, action, reward, terminated, next_obs, next_state) -> dict[str, float]:
+        """:meth:`update` on the tensors of ``UPDATE_KEYS``: ``obs [B, N, O]``, ``state [B, S]``,
+        ``action [B, N, A]``, ``reward [B, 1]``, ``terminated [B, 1]``, ``next_obs``, ``next_state``."""
         c = self.config
-        obs, state, action = batch.get((GROUP, "observation")), batch.get(STATE), batch.get((GROUP, "action"))
-        reward = batch.get(("next", TEAM_REWARD)).reshape(-1)
-        terminated = batch.get(("next", "terminated")).reshape(-1)
+        reward, terminated = reward.reshape(-1), terminated.reshape(-1)
         noise = (torch.randn_like(action) * c.policy_noise).clamp(-c.noise_clip, c.noise_clip)  # target smoothing
         with torch.no_grad():
-            next_action = torch.maximum(torch.minimum(self.target_actor(batch.get(("next", GROUP, "observation")))
-                                                      + noise, self.high), self.low)
-            next_q = self.target_critic.q(batch.get(("next", STATE)), next_action).min(0).values  # clipped double-Q
+            next_action = torch.maximum(torch.minimum(self.target_actor(next_obs) + noise, self.high), self.low)
+            next_q = self.target_critic.q(next_state, next_action).min(0).values  # clipped double-Q
             target = reward + c.gamma * (~terminated).to(reward.dtype) * next_q
         loss_q = (self.critic.q(state, action) - target).pow(2).sum(0).mean()
         self.opt_critic.zero_grad(set_to_none=True)
@@ -137,15 +167,12 @@ class MATD3:
         out = {"loss_qvalue": float(loss_q.detach())}
         self.updates += 1
         if self.updates % c.policy_delay == 0:
-            self.critic.requires_grad_(False)  # the actor loss moves the actors only
-            loss_a = -self.critic.q(state, self.actor_net(obs))[0].mean()
-            self.critic.requires_grad_(True)
+            loss_a = -self.critic.q(state, self.actor_net(obs), first=1).mean()  # -Q_1(s, mu(o))
             self.opt_actor.zero_grad(set_to_none=True)
-            loss_a.backward()
+            loss_a.backward(inputs=self._actor_params)  # the actor loss moves the actors only
             self.opt_actor.step()
             with torch.no_grad():  # soft target update of actors and critics
-                for target_net, net in ((self.target_actor, self.actor_net), (self.target_critic, self.critic)):
-                    torch._foreach_lerp_(list(target_net.parameters()), list(net.parameters()), c.tau)
+                torch._foreach_lerp_(self._target_params, self._online_params, c.tau)
             out["loss_actor"] = float(loss_a.detach())
         return out
 

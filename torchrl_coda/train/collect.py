@@ -140,9 +140,7 @@ def train_on_buffer(learner: MATD3, rb, n: int) -> int:
     if n <= 0:
         return 0
     size = learner.config.batch_size
-    batches = rb.sample(n * size).reshape(n, size)
-    for i in range(n):
-        learner.update(batches[i])
+    learner.update_batches(rb.sample(n * size).reshape(n, size))
     return n
 
 

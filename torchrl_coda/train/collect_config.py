@@ -36,6 +36,9 @@ class CollectConfig:
         episodes: episodes per snapshot dataset (Poor/Medium/Good).
         noise_sigma: dataset action noise σ.
         replay_every: keep every k-th training episode (the last of each block of k) in Replay.
+        replay_episodes: Replay holds exactly this many training episodes, evenly spaced over the run and
+            ending with its last complete episode (overrides ``replay_every``; for tasks whose episodes
+            end early, e.g. Ant, where the number of training episodes is not known in advance).
         poor_target, medium_target: absolute eval-return targets (override the fractions).
         poor_fraction, medium_fraction: targets as a fraction of the way from the step-0 (untrained) to the
             best eval return.
@@ -61,6 +64,7 @@ class CollectConfig:
     episodes: int = 10
     noise_sigma: float = 0.2
     replay_every: int = 1
+    replay_episodes: int | None = None
     poor_target: float | None = None
     medium_target: float | None = None
     poor_fraction: float = 0.1
@@ -70,6 +74,9 @@ class CollectConfig:
     learner: MATD3Config = field(default_factory=MATD3Config)
 
     def __post_init__(self):
+        if self.replay_every < 1 or (self.replay_episodes is not None and self.replay_episodes < 1):
+            raise ValueError(f"replay_every and replay_episodes must be >= 1, got {self.replay_every} and "
+                             f"{self.replay_episodes}")
         for name in ("total_steps", "eval_every", "checkpoint_every"):
             if getattr(self, name) % self.frames_per_batch:
                 raise ValueError(f"{name}={getattr(self, name)} must be a multiple of "

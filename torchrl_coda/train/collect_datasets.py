@@ -23,7 +23,7 @@ from torchrl_coda.train.behaviour import MATD3
 from torchrl_coda.train.collect_config import CollectConfig
 from torchrl_coda.train.collect_env import make_env, rollout_episodes
 
-__all__ = ["DATASETS", "select_snapshots", "write_datasets"]
+__all__ = ["DATASETS", "select_snapshots", "replay_episodes", "write_datasets"]
 
 DATASETS = ("Poor", "Medium", "Good", "Replay")
 
@@ -42,6 +42,21 @@ def select_snapshots(cfg: CollectConfig, snapshots: list[dict]) -> dict[str, dic
     return {"Poor": dict(_pick(snapshots, poor), target=poor),
             "Medium": dict(_pick(snapshots, medium), target=medium),
             "Good": dict(best, target="best")}
+
+
+def replay_episodes(n_complete: int, cfg: CollectConfig) -> torch.Tensor:
+    """Indices of the training episodes kept in Replay, out of the ``n_complete`` complete ones.
+
+    ``replay_every = k``: the last of each block of k (``k-1, 2k-1, ...``). ``replay_episodes = m``:
+    ``floor(j * n / m) - 1`` for ``j = 1..m``, evenly spaced and ending with the last episode (the same
+    episodes as ``replay_every = n / m`` when m divides n).
+    """
+    if cfg.replay_episodes is None:
+        return torch.arange(cfg.replay_every - 1, n_complete, cfg.replay_every)
+    if cfg.replay_episodes > n_complete:
+        raise ValueError(f"replay_episodes={cfg.replay_episodes}, but the run has only {n_complete} complete "
+                         "training episodes: train longer or ask for fewer")
+    return torch.arange(1, cfg.replay_episodes + 1) * n_complete // cfg.replay_episodes - 1
 
 
 def _versions() -> dict:
@@ -108,8 +123,7 @@ def write_datasets(cfg: CollectConfig, state: dict, log) -> dict[str, dict]:
     data = rb._storage._storage[: len(rb._storage)]
     done = data.get(("next", "done")).reshape(-1)
     ep = torch.cumsum(done.long(), 0) - done.long()
-    n_complete = int(done.sum())
-    keep_eps = torch.arange(cfg.replay_every - 1, n_complete, cfg.replay_every)
+    keep_eps = replay_episodes(int(done.sum()), cfg)
     td = data[torch.isin(ep, keep_eps)]
     _save(cfg, out, "Replay", td, cards, log, source="training replay buffer",
           behaviour=f"MATD3 training run: uniform-random actions for {cfg.random_steps} steps, then actors + "
