@@ -1,6 +1,7 @@
 """Dataset generator: tiny run writes 4 vaults + cards; same seed => same data; resume == uninterrupted."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -14,6 +15,12 @@ from torchrl_coda.train.collect import DATASETS, CollectConfig, collect, main  #
 from torchrl_coda.data.vault import episode_returns, load_vault, read_vault  # noqa: E402
 
 torch.set_num_threads(1)
+
+_CARD = {"behaviour", "env", "env_settings", "episode_length", "episode_returns", "episodes", "fields", "noise_sigma",
+         "return_max", "return_mean", "return_min", "return_std", "seed", "snapshot", "snapshot_eval_return",
+         "snapshot_train_step", "source", "transitions", "vault_name", "vault_uid", "versions"}
+SHARED_CARD_FIELDS = {"Poor": _CARD, "Medium": _CARD, "Good": _CARD, "Replay": _CARD | {"training_run"}}
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "datasets" / "mamujoco" / "2halfcheetah.vlt"
 
 
 def _cfg(out, **kw):
@@ -58,11 +65,23 @@ def test_writes_four_vaults_and_cards(run_a):
         # episodes end by the time limit only (HalfCheetah), never by termination
         assert not td["next", "terminated"].any()
         assert td["agent", "action"].abs().max() <= 1
+        # every field of the shared vaults' cards (shared/datasets/mamujoco/2halfcheetah.vlt/*.json)
+        assert SHARED_CARD_FIELDS[uid] <= set(card), SHARED_CARD_FIELDS[uid] - set(card)
+        assert set(card["env_settings"]) == {"scenario", "agent_conf", "agent_obsk", "underlying", "time_limit",
+                                             "terminates"}
+        assert card["env_settings"]["terminates"] is False and card["episode_length"] == 40
+        assert card["terminated_episodes"] == 0 and card["episode_lengths"]["max"] == 40
     for uid in ("Poor", "Medium", "Good"):
         card = cards[uid]
         assert card["episodes"] == 2 and card["transitions"] == 80 and card["noise_sigma"] == 0.2
+        assert card["snapshot_train_step"] == card["snapshot"]["train_step"]
+        assert card["snapshot"]["policy_files"] == [f"policies/{uid}_actor_0.pt", f"policies/{uid}_actor_1.pt"]
+        assert card["snapshot"]["selection"].startswith("best" if uid == "Good" else "eval return closest to")
         assert (vdir / "policies" / f"{uid}_actor_0.pt").is_file() and (vdir / "policies" / f"{uid}_actor_1.pt").is_file()
     assert cards["Replay"]["transitions"] == 240 and cards["Replay"]["episodes"] == 6
+    run = cards["Replay"]["training_run"]
+    assert run["env_steps"] == 240 and run["episodes"] == 6 and run["episode_indices"] == list(range(6))
+    assert run["random_phase_episodes_included"] == 2  # 80 random steps: the first two 40-step episodes
     # the stored actors load as the behaviour policy and act on the vault's observations
     from torchrl_coda.modules.behaviour_actors import load_behaviour_actors
 
@@ -151,3 +170,9 @@ def test_replay_selection_every_kth_or_an_exact_count():
         replay_episodes(60, cfg(replay_episodes=100))
     with pytest.raises(ValueError, match="replay_every and replay_episodes must be >= 1"):
         cfg(replay_episodes=0)
+
+
+@pytest.mark.skipif(not SHARED.is_dir(), reason="the shared datasets are not on this machine")
+def test_the_card_fields_listed_here_are_the_shared_cards():
+    for uid, fields in SHARED_CARD_FIELDS.items():
+        assert set(json.loads((SHARED / f"{uid}.json").read_text())) == fields

@@ -62,7 +62,13 @@ def test_generator_writes_four_vaults_with_terminated_and_truncated_episodes(vau
         assert td["agent", "observation"].shape[1:] == (N, O) and td["state"].shape[1:] == (S,)
         assert cards[uid]["episodes"] == 3 == episode_returns(td).numel()
         card = json.loads((root / f"{uid}.json").read_text())
-        assert card["env_settings"] == {"scenario": "Ant", "agent_conf": "4x2", "agent_obsk": 1, "time_limit": MAX_STEPS}
+        assert card["env_settings"] == {"scenario": "Ant", "agent_conf": "4x2", "agent_obsk": 1, "time_limit": MAX_STEPS,
+                                        "underlying": "Gymnasium Ant-v5 (defaults)", "terminates": True}
+        lengths = torch.bincount(td[EPISODE])  # episodes end early (terminated) or at the time limit
+        assert card["terminated_episodes"] == int(td["next", "terminated"].sum())
+        assert card["episode_lengths"] == {"min": int(lengths.min()), "mean": float(lengths.float().mean()),
+                                           "max": int(lengths.max())}
+        assert card["episode_length"] == (MAX_STEPS if bool((lengths == MAX_STEPS).all()) else None)
         assert all((root / "policies" / f"{uid}_actor_{i}.pt").is_file() for i in range(N))
 
 

@@ -26,6 +26,7 @@ from torchrl_coda.train.collect_env import make_env, rollout_episodes
 __all__ = ["DATASETS", "select_snapshots", "replay_episodes", "write_datasets"]
 
 DATASETS = ("Poor", "Medium", "Good", "Replay")
+NEVER_TERMINATES = ("HalfCheetah", "Swimmer")  # MuJoCo tasks with no unhealthy states: time limits only
 
 
 def _pick(snapshots: list[dict], target: float) -> dict:
@@ -73,13 +74,25 @@ def _versions() -> dict:
 
 
 def _card(cfg: CollectConfig, uid: str, td: TensorDict, leaves: dict, **extra) -> dict:
+    """The dataset card: the fields of the shared vaults' cards (``shared/datasets``), and the run's config.
+
+    ``episode_length`` is the length of every episode when they are all one length (None otherwise:
+    ``episode_lengths`` holds their min / mean / max and ``terminated_episodes`` how many ended early).
+    """
     returns = episode_returns(td).numpy()
+    lengths = torch.bincount(td.get(EPISODE).reshape(-1))
+    ended = td.get(("next", "terminated")).reshape(-1)
+    single = cfg.scenario + "-v5"  # the Gymnasium task behind mamujoco_v1 (its defaults)
     return {
         "vault_name": cfg.vault_name, "vault_uid": uid,
         "env": f"gymnasium_robotics.mamujoco_v1.parallel_env({cfg.scenario!r}, {cfg.agent_conf!r})",
         "env_settings": {"scenario": cfg.scenario, "agent_conf": cfg.agent_conf,
-                         "agent_obsk": cfg.agent_obsk, "time_limit": cfg.max_steps or 1000},
+                         "agent_obsk": cfg.agent_obsk, "underlying": f"Gymnasium {single} (defaults)",
+                         "time_limit": cfg.max_steps or 1000, "terminates": cfg.scenario not in NEVER_TERMINATES},
         "transitions": int(td.shape[0]), "episodes": int(returns.size),
+        "episode_length": int(lengths[0]) if bool((lengths == lengths[0]).all()) else None,
+        "episode_lengths": {"min": int(lengths.min()), "mean": float(lengths.float().mean()), "max": int(lengths.max())},
+        "terminated_episodes": int(ended.sum()),
         "return_mean": float(returns.mean()), "return_std": float(returns.std()),
         "return_min": float(returns.min()), "return_max": float(returns.max()),
         **extra,
@@ -109,12 +122,16 @@ def write_datasets(cfg: CollectConfig, state: dict, log) -> dict[str, dict]:
         with set_exploration_type(ExplorationType.RANDOM), torch.no_grad():
             td = rollout_episodes(env, learner.policy(cfg.noise_sigma), cfg.episodes)
         env.close()
+        selection = ("best eval return" if snap["target"] == "best"
+                     else f"eval return closest to {snap['target']:.1f}")
         _save(cfg, out, uid, td, cards, log, source="snapshot rollout",
               behaviour=f"deterministic snapshot actors + Gaussian noise N(0, {cfg.noise_sigma}^2) per action "
                         "dimension, clipped to [-1, 1]",
+              snapshot_train_step=snap["step"], snapshot_eval_return=snap["eval_return"],
               snapshot={"train_step": snap["step"], "eval_return": snap["eval_return"],
-                        "eval_returns": snap["eval_returns"], "target": snap["target"],
-                        "policy_file": f"policies/{uid}_actor_<i>.pt (agent i)"},
+                        "eval_returns": snap["eval_returns"], "selection": selection, "target": snap["target"],
+                        "width": cfg.learner.width,
+                        "policy_files": [f"policies/{uid}_actor_{i}.pt" for i in range(learner.actor_net.n_agents)]},
               noise_sigma=cfg.noise_sigma, seed=seed)
         for i, agent in enumerate(learner.agent_state_dicts()):  # the format load_behaviour_actors reads
             torch.save(agent, out / "policies" / f"{uid}_actor_{i}.pt")
@@ -124,11 +141,19 @@ def write_datasets(cfg: CollectConfig, state: dict, log) -> dict[str, dict]:
     done = data.get(("next", "done")).reshape(-1)
     ep = torch.cumsum(done.long(), 0) - done.long()
     keep_eps = replay_episodes(int(done.sum()), cfg)
+    ep_start = torch.cat([torch.zeros(1, dtype=torch.long), torch.nonzero(done).reshape(-1) + 1])  # first row of each
     td = data[torch.isin(ep, keep_eps)]
+    sigma = cfg.learner.exploration_sigma
     _save(cfg, out, "Replay", td, cards, log, source="training replay buffer",
           behaviour=f"MATD3 training run: uniform-random actions for {cfg.random_steps} steps, then actors + "
-                    f"N(0, {cfg.learner.exploration_sigma}^2) exploration noise",
-          episode_indices=keep_eps.tolist(), train_steps=state["step"], seed=cfg.seed,
+                    f"N(0, {sigma}^2) exploration noise, clipped to [-1, 1]",
+          snapshot_train_step=None, snapshot_eval_return=None, snapshot=None, noise_sigma=sigma, seed=cfg.seed,
+          training_run={"env_steps": state["step"], "episodes": int(done.sum()),
+                        "k": cfg.replay_every if cfg.replay_episodes is None else None,
+                        "replay_episodes": cfg.replay_episodes, "episode_indices": keep_eps.tolist(),
+                        "random_phase_episodes_included": int((ep_start[keep_eps] < cfg.random_steps).sum()),
+                        "exploration_noise_sigma": sigma, "initial_random_steps": cfg.random_steps, "seed": cfg.seed},
+          episode_indices=keep_eps.tolist(), train_steps=state["step"],
           snapshots=[{k: v for k, v in s.items() if k != "actor"} for s in state["snapshots"]])
     return cards
 
