@@ -89,7 +89,10 @@ def test_writes_four_vaults_and_cards(run_a):
     td = load_vault(vdir, "Good")[:5]
     assert good(td.select(("agent", "observation")))["agent", "action"].shape == (5, 2, 3)
     # Good is the best evaluated snapshot
-    snaps = json.loads((out / "summary.json").read_text())["snapshots"]
+    summary = json.loads((out / "summary.json").read_text())
+    snaps = summary["snapshots"]
+    assert summary["datasets"]["Good"]["snapshot_train_step"] == cards["Good"]["snapshot"]["train_step"]
+    assert (out / "eval_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"  # the eval curve, as a PNG
     assert cards["Good"]["snapshot"]["eval_return"] == max(s["eval_return"] for s in snaps)
     assert [s["step"] for s in snaps] == [0, 80, 160, 240]
     # no temp files left behind by the atomic writes

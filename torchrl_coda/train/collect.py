@@ -186,10 +186,40 @@ def collect(cfg: CollectConfig, *, resume: bool = True, log=None) -> dict[str, d
         "datasets_wall_s": time.perf_counter() - t0,
         "snapshots": [{k: v for k, v in s.items() if k != "actor"} for s in state["snapshots"]],
         "datasets": {uid: {k: c[k] for k in ("episodes", "transitions", "return_mean", "return_std",
-                                             "return_min", "return_max")} for uid, c in cards.items()},
+                                             "return_min", "return_max", "snapshot_train_step",
+                                             "snapshot_eval_return")} for uid, c in cards.items()},
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    plot_eval_curve(summary, out / "eval_curve.png", title=f"{cfg.vault_name}: MATD3 training run")
     return cards
+
+
+def plot_eval_curve(summary: dict, path: Path, title: str = "") -> None:
+    """The run's evaluation returns against env steps (each episode a dot, their mean a line), with the
+    Poor / Medium / Good snapshots marked and their datasets' mean return beside them; a PNG."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:  # pragma: no cover - matplotlib is the "examples" extra
+        return
+    snaps = summary["snapshots"]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for s in snaps:
+        ax.scatter([s["step"]] * len(s["eval_returns"]), s["eval_returns"], s=6, color="0.6")
+    ax.plot([s["step"] for s in snaps], [s["eval_return"] for s in snaps], color="C0", label="eval return (mean)")
+    for k, uid in enumerate(("Poor", "Medium", "Good")):
+        d = summary["datasets"].get(uid) or {}
+        if d.get("snapshot_train_step") is None:
+            continue
+        ax.scatter([d["snapshot_train_step"]], [d["snapshot_eval_return"]], s=60, marker="o", color=f"C{k + 1}",
+                   zorder=3, label=f"{uid}: snapshot; dataset mean {d['return_mean']:.0f}")
+    ax.set(xlabel="env step", ylabel="episode return (deterministic actors)", title=title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
 
 
 def _parse(argv=None) -> tuple[CollectConfig, bool, int]:
