@@ -22,7 +22,8 @@ class EnsembleLinear(nn.Module):
 
     ``weight`` is ``[K, I, O]`` (``nn.Linear``'s ``[O, I]``, transposed, per network) and ``bias``
     ``[K, 1, O]``; both start as ``nn.Linear``'s default, ``U(-1/sqrt(I), 1/sqrt(I))``. A 2-D input
-    ``[M, I]`` is shared by all K maps (one ``[M, I] @ [I, K*O]`` matmul).
+    ``[M, I]`` is shared by all K maps (expanded, not copied; the output stays contiguous, where one
+    ``[M, I] @ [I, K*O]`` matmul left it transposed and cost later copies).
     """
 
     def __init__(self, k: int, in_features: int, out_features: int):
@@ -34,10 +35,8 @@ class EnsembleLinear(nn.Module):
     def forward(self, x: torch.Tensor, first: int | None = None) -> torch.Tensor:
         """``[K, M, I]`` (or a shared ``[M, I]``) to ``[K, M, O]``; ``first=k``: the first k networks only."""
         weight, bias = (self.weight, self.bias) if first is None else (self.weight[:first], self.bias[:first])
-        if x.dim() == 2:  # [M, I] shared by all networks: one [M, I] @ [I, K*O] matmul
-            k, i, o = weight.shape
-            w = weight.permute(1, 0, 2).reshape(i, k * o)
-            return (x @ w).reshape(-1, k, o).transpose(0, 1) + bias
+        if x.dim() == 2:  # [M, I] shared by all networks: a stride-0 view, so the output is a contiguous [K, M, O]
+            x = x.expand(weight.shape[0], *x.shape)
         return torch.baddbmm(bias, x, weight)
 
 
