@@ -105,7 +105,7 @@ class MATD3:
         self.critic = TwinCritic(TwinCriticConfig(n_state, n_agents, n_act, width, num_critics=2))
         self.target_actor = copy.deepcopy(self.actor_net).requires_grad_(False)
         self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
-        # fused: one kernel per step for all parameters (the same Adam; the per-tensor loop cost a tenth of an update)
+        # fused: one kernel per step for all parameters (the same Adam, without its per-tensor Python loop)
         self.opt_actor = torch.optim.Adam(self.actor_net.parameters(), lr=config.lr_actor, fused=True)
         self.opt_critic = torch.optim.Adam(self.critic.parameters(), lr=config.lr_critic, fused=True)
         self._actor_params = list(self.actor_net.parameters())
