@@ -127,10 +127,7 @@ class Loop:
             if hasattr(self.learner, "update_batches"):
                 train_on_buffer(self.learner, self.rb, n)  # the generator's own step (one update per env step)
             else:  # the baseline commit's train_on_buffer: one sample, then update() per batch
-                size = self.learner.config.batch_size
-                batches = self.rb.sample(n * size).reshape(n, size)
-                for i in range(n):
-                    self.learner.update(batches[i])
+                self._update_each(n)
             done += n
         return done / (time.perf_counter() - t0)
 
@@ -140,12 +137,16 @@ class Loop:
         while done < steps:
             done += self._extend(next(self.it))
         collect_ms = 1e3 * (time.perf_counter() - t0) / done
+        return {"collect_ms_per_step": collect_ms, "update_ms": 1e3 * self._update_each(steps) / steps}
+
+    def _update_each(self, n: int) -> float:
+        """``n`` calls of ``learner.update`` on one ``n``-batch sample; the seconds they took."""
         size = self.learner.config.batch_size
-        batches = self.rb.sample(steps * size).reshape(steps, size)
+        batches = self.rb.sample(n * size).reshape(n, size)
         t0 = time.perf_counter()
-        for i in range(steps):
+        for i in range(n):
             self.learner.update(batches[i])
-        return {"collect_ms_per_step": collect_ms, "update_ms": 1e3 * (time.perf_counter() - t0) / steps}
+        return time.perf_counter() - t0
 
     def update_flops(self) -> int:
         """FLOPs of one update, averaged over a ``policy_delay`` cycle (critic updates and one actor update)."""
