@@ -6,10 +6,12 @@
 One training step is what ``torchrl_coda.train.collect`` does after its random phase, per env step:
 the ``Collector`` steps the env with the MATD3 actors plus exploration noise (batches of 50 steps),
 the batch goes to the replay buffer, and one MATD3 update (batch 256, width 128) runs per env step.
-Two learners run the same loop, in the same process, one torch thread:
+Two learners run the same loop, in the same process, one torch thread, on today's env (its
+wrapper builds each step's output one tensor per field, ``torchrl_coda.envs.mamujoco``):
 
 * ``current``  - :class:`torchrl_coda.train.behaviour.MATD3` (agents and critics batched, tensor update,
-  fused Adam, ``Q_1`` alone in the actor loss, actors and exploration noise in one policy module);
+  fused Adam stepped through its functional form, ``Q_1`` alone in the actor loss, actors and exploration
+  noise in one policy module);
 * ``baseline`` - the MATD3 of commit ``--baseline`` (default e011078: TorchRL's ``TD3Loss`` over a
   ``MultiAgentMLP``), read from git (``git show``); skipped with a note outside a git checkout.
 

@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from tensordict import TensorDict
 
 pytest.importorskip("gymnasium_robotics")
 
@@ -67,3 +68,32 @@ def test_episode_seeds_counter_resumes():
     env2.base_env._env.episode = 2  # as restored from a checkpoint: the next reset uses seed 5 + 2
     assert torch.equal(env2.reset()["agent", "observation"], first[1])
     assert not torch.equal(first[0], first[1])
+
+
+@pytest.mark.parametrize("scenario,conf,max_steps", [("HalfCheetah", "2x3", 15), ("Ant", "4x2", 40),
+                                                      ("HalfCheetah", "6x1", 15)])
+def test_team_step_equals_torchrl_step_field_for_field(scenario, conf, max_steps):
+    """The wrapper's one-tensor-per-field ``_step`` against TorchRL's ``PettingZooWrapper._step``, on
+    two envs stepped side by side with the same actions, through time limits and (Ant) terminations."""
+    from torchrl.envs import PettingZooWrapper
+
+    ours, ref = (make_mamujoco_env(scenario, conf, seed=3, max_steps=max_steps).base_env for _ in range(2))
+    assert ours._team is not None  # MaMuJoCo: parallel, one group, no masks
+    ours.reset(), ref.reset()
+    gen = torch.Generator().manual_seed(0)
+    ends = {"terminated": 0, "truncated": 0}
+    for _ in range(120):
+        action = torch.rand(ours.full_action_spec["agent", "action"].shape, generator=gen) * 2 - 1
+        a = ours._step(TensorDict({("agent", "action"): action}))
+        b = PettingZooWrapper._step(ref, TensorDict({("agent", "action"): action.clone()}))
+        assert set(a.keys(True, True)) == set(b.keys(True, True))
+        for key in b.keys(True, True):
+            assert a[key].dtype == b[key].dtype and a[key].shape == b[key].shape, key
+            assert torch.equal(a[key], b[key]), key
+        if b["done"].any():
+            ends["terminated"] += int(b["terminated"].any())
+            ends["truncated"] += int(b["truncated"].any())
+            ours._reset(), ref._reset()
+    assert ends["truncated"] > 0
+    if scenario == "Ant":  # random actions topple the Ant: its episodes end by termination
+        assert ends["terminated"] > 0

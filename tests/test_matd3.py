@@ -10,7 +10,7 @@ from torchrl.data import Bounded
 
 from torchrl_coda.modules import AgentMLP
 from torchrl_coda.modules.behaviour_actors import _mlp_from_state_dict
-from torchrl_coda.train.behaviour import MATD3, TEAM_REWARD, MATD3Config
+from torchrl_coda.train.behaviour import MATD3, TEAM_REWARD, MATD3Config, adam_step
 
 N, O, A, S, B = 4, 7, 2, 11, 16
 
@@ -144,3 +144,25 @@ def test_exploration_policy_adds_clipped_noise_only_under_random_exploration():
     assert (noisy - mean)[inside].std().item() == pytest.approx(0.3, rel=0.05)
     assert (noisy - mean)[inside].mean().abs().item() < 0.02
     assert wide.abs().max() <= 1 and (wide.abs() == 1).float().mean() > 0.5  # clipped to the action bounds
+
+
+def test_adam_step_is_the_optimiser_step_exactly():
+    """``adam_step`` (the functional Adam on the optimiser's state) against ``opt.step()``: the same
+    parameters and state, bit for bit, over 20 steps with weight decay; the first step creates the state."""
+    torch.manual_seed(0)
+    nets = [nn.Sequential(nn.Linear(5, 7), nn.ReLU(), nn.Linear(7, 2))]
+    nets.append(copy.deepcopy(nets[0]))
+    opts = [torch.optim.Adam(n.parameters(), lr=1e-2, weight_decay=0.01, fused=True) for n in nets]
+    for _ in range(20):
+        x = torch.randn(9, 5)
+        for net, opt, step in zip(nets, opts, (lambda o: o.step(), adam_step)):
+            opt.zero_grad(set_to_none=True)
+            net(x).pow(2).sum().backward()
+            step(opt)
+    for a, b in zip(*(n.parameters() for n in nets)):
+        assert torch.equal(a, b)
+    sa, sb = (o.state_dict()["state"] for o in opts)
+    assert float(sb[0]["step"]) == 20
+    for i in sa:
+        for k in ("step", "exp_avg", "exp_avg_sq"):
+            assert torch.equal(sa[i][k], sb[i][k])

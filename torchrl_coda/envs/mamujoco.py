@@ -45,7 +45,9 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+import torch
 from pettingzoo.utils import BaseParallelWrapper
+from tensordict import TensorDict
 from torchrl.envs import Compose, DoubleToFloat, InitTracker, PettingZooWrapper, RewardSum, TransformedEnv
 
 from torchrl_coda.data.keys import GROUP
@@ -256,11 +258,17 @@ def _make_parallel_env(config: MaMuJoCoConfig):
 
 
 class _PettingZooWrapper(PettingZooWrapper):
-    """TorchRL's ``PettingZooWrapper`` with the PettingZoo env's ``agents`` and ``state()`` forwarded.
+    """TorchRL's ``PettingZooWrapper`` specialised to MaMuJoCo's fixed team.
 
-    The wrapper reads ``self.agents`` (the live agents) and calls ``self.state()`` (the global state) on
-    every step; neither is an attribute of the wrapper, so each went through ``EnvBase.__getattr__``,
-    which lists the class's attributes (``dir``) twice before forwarding to the PettingZoo env.
+    * ``agents`` and ``state()`` are forwarded to the PettingZoo env. The wrapper reads both on every
+      step; neither is an attribute of the wrapper, so each went through ``EnvBase.__getattr__``, which
+      lists the class's attributes (``dir``) twice before forwarding.
+    * ``_step`` builds the step's output directly when the env is what MaMuJoCo always is: parallel, one
+      group, no action masks, no dead-agent mask. TorchRL's general ``_step`` clones a zeroed output,
+      deep-copies the observation and info dicts (for action masks), indexes the observation spec once
+      per agent and fills every agent's reward, done flags and info entries one ``torch.tensor`` at a
+      time; here each field is one stacked tensor. The output is the same TensorDict, field for field
+      (``tests/test_mamujoco_env.py`` steps both side by side); any other configuration runs TorchRL's.
     """
 
     @property
@@ -269,6 +277,54 @@ class _PettingZooWrapper(PettingZooWrapper):
 
     def state(self):
         return self._env.state()
+
+    def _init_env(self) -> None:
+        super()._init_env()  # (it completes the specs: info entries, action masks, the state)
+        self._team = None
+        if not self.parallel or self.use_mask or len(self.group_map) != 1:
+            return
+        (group, names), = self.group_map.items()
+        zero = self.cached_step_output_zero
+        info = zero.get((group, "info"), None)
+        if self.has_action_mask[group] or (info is not None and any(v.shape != (len(names),)
+                                                                  for v in info.values())):
+            return
+        self._team = {"group": group, "names": list(names),
+                      "obs_dtype": self.observation_spec[group, "observation"].dtype,
+                      "info": None if info is None else {k: v.dtype for k, v in info.items()}}
+
+    def _step(self, tensordict):
+        team = self._team
+        if team is None:
+            return super()._step(tensordict)
+        obs, rewards, terms, truncs, infos = self._step_parallel(tensordict)
+        names, group, device = team["names"], team["group"], self.device
+        missing = [a for a in names if a not in obs]
+        if missing:  # as TorchRL's _step: without use_mask every agent must be live
+            raise ValueError(f"Dead agents {missing} found in the environment, you need to set use_mask=True "
+                             "to allow this.")
+        term = torch.tensor([[bool(terms[a])] for a in names], device=device)
+        trunc = torch.tensor([[bool(truncs[a])] for a in names], device=device)
+        agent = {
+            "observation": torch.as_tensor(np.stack([obs[a] for a in names]), dtype=team["obs_dtype"],
+                                           device=device),
+            "reward": torch.tensor([[float(rewards[a])] for a in names], dtype=torch.float32, device=device),
+            "done": term | trunc, "terminated": term, "truncated": trunc,
+        }
+        if team["info"] is not None:
+            agent["info"] = TensorDict(
+                {k: torch.tensor([infos[a][k] for a in names], dtype=dtype, device=device)
+                 for k, dtype in team["info"].items()}, batch_size=[len(names)], device=device)
+        out = {group: TensorDict(agent, batch_size=[len(names)], device=device)}
+        if self.done_on_any:  # the env-level flags: any agent's (TorchRL's _aggregate_done)
+            out.update(done=agent["done"].any().reshape(1), terminated=term.any().reshape(1),
+                       truncated=trunc.any().reshape(1))
+        else:
+            out.update(done=agent["done"].all().reshape(1), terminated=term.all().reshape(1),
+                       truncated=trunc.all().reshape(1))
+        if self.return_state:
+            out["state"] = self.observation_spec["state"].encode(self.state())
+        return TensorDict(out, batch_size=[], device=device)
 
 
 def make_mamujoco_env(

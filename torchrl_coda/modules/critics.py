@@ -189,9 +189,10 @@ class TwinCritic(TensorDictModuleBase):
         """
         lead = state.shape[:-1]
         x = torch.cat([state, action.flatten(-2)], -1).reshape(-1, self.layers[0].weight.shape[1])
-        for layer in self.layers[:-1]:
+        *hidden, last = self.layers  # (iterated, not sliced: a slice builds a new ModuleList every call)
+        for layer in hidden:
             x = torch.relu_(layer(x, first))  # (in place: the layer output is not needed for its backward)
-        return self.layers[-1](x, first).reshape(self.config.num_critics if first is None else first, *lead)
+        return last(x, first).reshape(self.config.num_critics if first is None else first, *lead)
 
     def forward(self, tensordict):
         q = self.q(tensordict.get(STATE), tensordict.get(ACTION_KEY))  # [K, *B]

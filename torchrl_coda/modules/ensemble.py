@@ -68,9 +68,10 @@ class AgentMLP(nn.Module):
                              f"(expected [*B, {self.n_agents}, {self.layers[0].weight.shape[1]}], one row per agent)")
         lead, n = x.shape[:-2], self.n_agents
         h = x.reshape(-1, n, x.shape[-1]).transpose(0, 1)  # [N, M, I]: the agents are the ensemble
-        for layer in self.layers[:-1]:
+        *hidden, last = self.layers  # (iterated, not sliced: a slice builds a new ModuleList every call)
+        for layer in hidden:
             h = torch.relu_(layer(h))  # (in place: the layer output is not needed for its backward)
-        h = torch.tanh(self.layers[-1](h))
+        h = torch.tanh(last(h))
         return h.transpose(0, 1).reshape(*lead, n, h.shape[-1])
 
     def agent_state_dict(self, i: int) -> dict[str, torch.Tensor]:
