@@ -184,3 +184,30 @@ def test_auto_in_codacollector(saturated_model):
     rounds = [c.source.last_round["guidance_scale"] for batch in c if batch is not None]
     assert len(rounds) == 2 and all(lam in GRID for lam in rounds)
     assert c.source.last_round["probe_trajectories"] == 16
+
+
+def test_a_realism_check_with_a_batch_score_is_judged_by_it(sliced_model):
+    """A check with ``batch(x)`` (physics: the report's RMS) is scored by it, not by the mean of its
+    per-trajectory scores; the records hold the batch scores."""
+    model, _ = sliced_model
+    per_trajectory = ObservationStateConsistency.from_model(model)
+
+    class Scaled:  # the same check, with a batch score of its own (2 x the RMS of the per-trajectory scores)
+        returned = []
+
+        def __call__(self, x):
+            return per_trajectory(x)
+
+        def batch(self, x):
+            self.returned.append(2 * float(per_trajectory(x).pow(2).mean().sqrt()))
+            return self.returned[-1]
+
+    policy = deterministic([[0.9], [-0.9]])
+    grid = (0.0, 1.0, 10.0)
+    plain = source(model, policy, grid=grid, collapse_fraction=None, realism=per_trajectory).probe_scales()
+    check = Scaled()
+    scaled = source(model, policy, grid=grid, collapse_fraction=None, realism=check).probe_scales()
+    assert plain["log_likelihood"] == scaled["log_likelihood"]  # the same probes (same seed)
+    assert scaled["realism"] == check.returned and len(check.returned) == len(grid)
+    for mean, batch in zip(plain["realism"], scaled["realism"]):  # RMS >= mean: 2 RMS > 1.99 mean
+        assert batch > 1.99 * mean > 0

@@ -211,3 +211,20 @@ def test_ant_state_replays_and_its_observations_follow_the_map():
     err = observation_mismatch(ro["agent", "observation"].double(), ro["state"].double(), index,
                                ro["state"].double().std(0).clamp_min(1e-6))
     assert len(index) == 4 and len(index[0]) == 42 and float(err.abs().max()) == 0.0
+
+
+def test_physics_realism_batch_score_is_the_reports_state_error(reference, simulator):
+    """The adaptive probe's batch score is the report's ``state_error`` (global RMS) on the same windows,
+    not the mean of per-trajectory RMS, which Jensen's inequality puts below it."""
+    from torchrl_coda.data.trajectories import TrajectoryLayout
+
+    w = _reshift(reference.held_out_windows[:6])  # the last step's successor unknown, as in generated windows
+    gen = torch.Generator().manual_seed(1)
+    noise = torch.randn(w["agent", "action"].shape, generator=gen) * torch.linspace(0, 0.3, 6)[:, None, None, None]
+    w.set(("agent", "action"), (w["agent", "action"] + noise).clamp(-1, 1))  # trajectories broken by different amounts
+    layout = TrajectoryLayout.from_tensordict(w.reshape(-1))
+    realism = PhysicsRealism(simulator, layout, reference.state_std)
+    x = layout.to_channels(w)
+    report = realism_report(w, reference, simulator=simulator).headline()["state_error"]
+    assert realism.batch(x) == pytest.approx(report, rel=1e-5)
+    assert float(realism(x).mean()) < 0.97 * realism.batch(x)  # the per-trajectory mean reads low

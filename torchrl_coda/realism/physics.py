@@ -108,10 +108,26 @@ class PhysicsRealism:
             raise ValueError("physics realism needs a layout with a global state (state_dim > 0)")
         self.simulator, self.layout, self.state_std = simulator, layout, state_std
 
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+    def _squared(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``([B, H] squared error per step (mean over dims; 0 where unknown), [B, H] valid)``."""
         windows = self.layout.from_channels(x)
-        valid = known_successor(windows)  # [B, H]
+        valid = known_successor(windows).cpu()  # [B, H]
         err = physics_errors(windows, self.simulator, self.state_std, self.layout.keys)["state_error"]
         per_step = torch.zeros(valid.shape, dtype=torch.float64)
-        per_step[valid.cpu()] = err.pow(2).mean(-1)
-        return (per_step.sum(1) / valid.sum(1).clamp_min(1).cpu()).sqrt().to(x.device, x.dtype)
+        per_step[valid] = err.pow(2).mean(-1)
+        return per_step, valid
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        per_step, valid = self._squared(x)
+        return (per_step.sum(1) / valid.sum(1).clamp_min(1)).sqrt().to(x.device, x.dtype)
+
+    def batch(self, x: torch.Tensor) -> float:
+        """The batch's RMS one-step state error over all its transitions and dims: the realism
+        report's ``state_error`` (``state_error_rms``), so a probe is judged on the report's scale.
+
+        The mean of the per-trajectory RMS (``self(x).mean()``) is lower by Jensen's inequality
+        (about 12 % on the Replay model's guided probes): compared with a threshold defined on the
+        report's number it would let through batches the report fails.
+        """
+        per_step, valid = self._squared(x)
+        return float((per_step.sum() / valid.sum().clamp_min(1)).sqrt())

@@ -10,8 +10,8 @@ grid (same noise for every lambda), scores it, and generates the round's traject
     lambda* = argmax_{lambda admissible} mean_probe sum_t sum_i log pi_i(a_t^i | o_t^i)
 
 (the log-density of the guidance itself). A lambda is admissible when the probe stays as realistic
-as the unguided one: its mean realism mismatch is at most ``(1 + realism_tolerance)`` times
-lambda = 0's. The default realism check, :class:`ObservationStateConsistency`, uses the fact that
+as the unguided one: its realism mismatch (the check's batch score) is at most
+``(1 + realism_tolerance)`` times lambda = 0's. The default realism check, :class:`ObservationStateConsistency`, uses the fact that
 in MaMuJoCo each agent's observation is an exact slice of the global state: the map "observation
 channel -> equal state channel" is learned from the training data, and a sample's mismatch is the
 mean absolute difference over those pairs (in units of the channel's data std). Layouts without
@@ -130,7 +130,7 @@ class AdaptiveScale:
     Attributes:
         grid: candidate lambdas, increasing, starting with 0 (unguided: the reference).
         probe_trajectories: trajectories sampled per lambda (the same noise for every lambda).
-        realism_tolerance: admissible if the probe's mean realism mismatch is at most
+        realism_tolerance: admissible if the probe's realism mismatch is at most
             ``(1 + realism_tolerance)`` times lambda = 0's (plus ``1e-3``, for a model whose
             unguided samples match exactly).
         collapse_fraction: stop probing once a lambda's likelihood is below
@@ -139,7 +139,9 @@ class AdaptiveScale:
         realism: ``"auto"`` (an :class:`ObservationStateConsistency` learned from the model's
             training data, likelihood only when there is no such map), ``None`` (likelihood
             only), or a callable ``channels [B, C, H] -> [B]`` mismatch (lower is more realistic),
-            e.g. the simulator's :class:`~torchrl_coda.realism.physics.PhysicsRealism`.
+            e.g. the simulator's :class:`~torchrl_coda.realism.physics.PhysicsRealism`. A probe's
+            mismatch is the callable's ``batch(x)`` where it has one (physics: the batch's RMS, the
+            realism report's number), else the mean of its ``[B]`` scores.
         realism_max: an absolute bound on the probe's mean mismatch on top of the relative one
             (``None``: none); e.g. 0.25 data std of one-step state error with physics realism.
     """
@@ -177,7 +179,7 @@ def choose_scale(grid, log_likelihood, realism=None, tolerance: float = 0.25,
     Args:
         grid: the probed lambdas, ``grid[0] == 0``.
         log_likelihood: mean probe log-likelihood per lambda.
-        realism: mean probe realism mismatch per lambda (``None``: likelihood only).
+        realism: probe realism mismatch per lambda (``None``: likelihood only).
         tolerance: admissible iff ``realism[i] <= (1 + tolerance) realism[0] + 1e-3``.
         realism_max: and ``realism[i] <= realism_max`` (``None``: no absolute bound; lambda = 0
             stays admissible either way: it is the unguided fallback).

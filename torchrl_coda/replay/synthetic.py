@@ -289,8 +289,8 @@ class SyntheticSource:
             ll = base.trajectory_log_prob(base.policy_inputs(x, layout), layout)
             grid.append(lam)
             lls.append(float(ll.mean()))
-            if realism is not None:
-                mismatch.append(float(realism(x).mean()))
+            if realism is not None:  # the check's own batch score where it has one (physics: the report's RMS)
+                mismatch.append(float(realism.batch(x)) if hasattr(realism, "batch") else float(realism(x).mean()))
             ll0, best = lls[0], max(v if math.isfinite(v) else -math.inf for v in lls)
             if (a.collapse_fraction is not None and math.isfinite(ll0) and best > ll0
                     and not lls[-1] >= ll0 + (1 - a.collapse_fraction) * (best - ll0)):
