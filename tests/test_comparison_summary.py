@@ -77,7 +77,9 @@ def test_lambda_arms_are_summarised_apart_with_paired_differences(runs):
     assert d["pool_realism"]["state_error"] == pytest.approx(0.25) and d["chosen_guidance_scales"] == [1.0, 3.0] * 3
     paired = {(p["a"], p["b"]): p for p in summary["Replay"]["paired"]}
     assert set(paired) == {("maddpg_bc-coda-auto", "maddpg_bc-none"), ("maddpg_bc-coda-auto", "maddpg_bc-coda-0.6"),
-                           ("maddpg_bc-diffusion", "maddpg_bc-none"), ("maddpg_bc-coda-auto", "maddpg_bc-diffusion")}
+                           ("maddpg_bc-diffusion", "maddpg_bc-none"), ("maddpg_bc-coda-auto", "maddpg_bc-diffusion"),
+                           ("maddpg_bc-coda-0.6", "maddpg_bc-none")}
+    assert paired[("maddpg_bc-coda-0.6", "maddpg_bc-none")]["differences"] == [-10.0, -11.0, -12.0]
     auto_none = paired[("maddpg_bc-coda-auto", "maddpg_bc-none")]
     assert auto_none["differences"] == [10.0, 11.0, 12.0] and auto_none["n"] == 3
     assert auto_none["ci_low"] == pytest.approx(11.0 - 4.3027 * 1 / math.sqrt(3), abs=1e-3)

@@ -40,8 +40,9 @@ METHOD_LABELS = {
     ("bc", "none"): "BC only",
 }
 # the comparisons the table reports as paired differences (a − b over matched seeds)
-PAIRS = (("maddpg_bc-coda-auto", "maddpg_bc-none"), ("maddpg_bc-diffusion", "maddpg_bc-none"),
-         ("maddpg_bc-coda-auto", "maddpg_bc-coda-0.6"), ("maddpg_bc-coda-auto", "maddpg_bc-diffusion"))
+PAIRS = (("maddpg_bc-coda-auto", "maddpg_bc-none"), ("maddpg_bc-coda-0.6", "maddpg_bc-none"),
+         ("maddpg_bc-diffusion", "maddpg_bc-none"), ("maddpg_bc-coda-auto", "maddpg_bc-coda-0.6"),
+         ("maddpg_bc-coda-auto", "maddpg_bc-diffusion"))
 POOL_REALISM_KEYS = ("state_error", "reward_error_rel", "observation_mismatch")
 
 
