@@ -20,7 +20,8 @@ of ``--steps`` training steps alternate between the learners (the order flips ev
 float32 matmul loop measuring the machine's rate between them. The JSON keeps every repeat, the
 FLOPs of one update (``FlopCounterMode``) and its floor at the measured rate, the env alone
 (random actions, no update), the split of a training step (``collect_ms_per_step``: the collector
-with the learner's exploration policy and the buffer writes, no update; ``update_ms``: one update) and
+with the learner's exploration policy and the buffer writes, no update; ``update_ms``: one update, as
+the generator runs it) and
 the targets (>= 150 steps/s for 4Ant, >= 250 for 2HalfCheetah).
 """
 
@@ -142,12 +143,16 @@ class Loop:
         return {"collect_ms_per_step": collect_ms, "update_ms": 1e3 * self._update_each(steps) / steps}
 
     def _update_each(self, n: int) -> float:
-        """``n`` calls of ``learner.update`` on one ``n``-batch sample; the seconds they took."""
+        """``n`` updates on one ``n``-batch sample, as the learner's generator runs them (``update_batches``
+        where the learner has it, else ``update`` per batch); the seconds they took."""
         size = self.learner.config.batch_size
         batches = self.rb.sample(n * size).reshape(n, size)
         t0 = time.perf_counter()
-        for i in range(n):
-            self.learner.update(batches[i])
+        if hasattr(self.learner, "update_batches"):
+            self.learner.update_batches(batches)
+        else:
+            for i in range(n):
+                self.learner.update(batches[i])
         return time.perf_counter() - t0
 
     def update_flops(self) -> int:
