@@ -286,8 +286,8 @@ class _PettingZooWrapper(PettingZooWrapper):
         (group, names), = self.group_map.items()
         zero = self.cached_step_output_zero
         info = zero.get((group, "info"), None)
-        if self.has_action_mask[group] or (info is not None and any(v.shape != (len(names),)
-                                                                  for v in info.values())):
+        flat_info = info is None or all(isinstance(v, torch.Tensor) and v.shape == (len(names),) for v in info.values())
+        if self.has_action_mask[group] or not flat_info:  # (one scalar per agent per info entry, as MaMuJoCo's)
             return
         self._team = {"group": group, "names": list(names),
                       "obs_dtype": self.observation_spec[group, "observation"].dtype,
