@@ -126,8 +126,9 @@ class PhysicsRealism:
         report's ``state_error`` (``state_error_rms``), so a probe is judged on the report's scale.
 
         The mean of the per-trajectory RMS (``self(x).mean()``) is lower by Jensen's inequality
-        (about 12 % on the Replay model's guided probes): compared with a threshold defined on the
-        report's number it would let through batches the report fails.
+        (8 % on 16 unguided 64-window probes of the Replay model, ``benchmarks/probe_realism.py``;
+        12 % over the comparison's Replay refreshes): compared with a threshold defined on the
+        report's number it lets through batches the report fails.
         """
         per_step, valid = self._squared(x)
         return float((per_step.sum() / valid.sum().clamp_min(1)).sqrt())

@@ -11,12 +11,13 @@ grid (same noise for every lambda), scores it, and generates the round's traject
 
 (the log-density of the guidance itself). A lambda is admissible when the probe stays as realistic
 as the unguided one: its realism mismatch (the check's batch score) is at most
-``(1 + realism_tolerance)`` times lambda = 0's. The default realism check, :class:`ObservationStateConsistency`, uses the fact that
-in MaMuJoCo each agent's observation is an exact slice of the global state: the map "observation
-channel -> equal state channel" is learned from the training data, and a sample's mismatch is the
-mean absolute difference over those pairs (in units of the channel's data std). Layouts without
-such a map (no global state, e.g. the polynomial games, or no observation channel equal to a
-state channel) fall back to likelihood only. Probing stops at the collapse: once a lambda's
+``(1 + realism_tolerance)`` times lambda = 0's. The default realism check,
+:class:`ObservationStateConsistency`, uses the fact that in MaMuJoCo each agent's observation is
+an exact slice of the global state: the map "observation channel -> equal state channel" is
+learned from the training data, and a sample's mismatch is the mean absolute difference over
+those pairs (in units of the channel's data std). Layouts without such a map (no global state,
+e.g. the polynomial games, or no observation channel equal to a state channel) fall back to
+likelihood only. Probing stops at the collapse: once a lambda's
 likelihood has fallen back by more than ``collapse_fraction`` of the best gain over lambda = 0,
 larger lambdas are not probed. The guidance object stays stateless (DESIGN §10): the choice is
 made per round by the source and recorded in :attr:`SyntheticSource.last_round` (chosen lambda,
@@ -142,7 +143,7 @@ class AdaptiveScale:
             e.g. the simulator's :class:`~torchrl_coda.realism.physics.PhysicsRealism`. A probe's
             mismatch is the callable's ``batch(x)`` where it has one (physics: the batch's RMS, the
             realism report's number), else the mean of its ``[B]`` scores.
-        realism_max: an absolute bound on the probe's mean mismatch on top of the relative one
+        realism_max: an absolute bound on the probe's mismatch on top of the relative one
             (``None``: none); e.g. 0.25 data std of one-step state error with physics realism.
     """
 
