@@ -127,7 +127,7 @@ class PhysicsRealism:
 
         The mean of the per-trajectory RMS (``self(x).mean()``) is lower by Jensen's inequality
         (8 % on 16 unguided 64-window probes of the Replay model, ``benchmarks/probe_realism.py``;
-        12 % over the comparison's Replay refreshes): compared with a threshold defined on the
+        about 11 % over the comparison's Replay refreshes): compared with a threshold defined on the
         report's number it lets through batches the report fails.
         """
         per_step, valid = self._squared(x)

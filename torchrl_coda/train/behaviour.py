@@ -78,15 +78,14 @@ def adam_step(opt: torch.optim.Adam) -> None:
     form ``Adam.step`` itself calls) on the optimiser's own state, so its ``state_dict`` stays the record.
 
     The same update as ``opt.step()`` (tested to match it exactly); it skips the ``Optimizer`` wrapper's
-    per-call work (step hooks, a profiler range, grad-mode switching, regrouping the tensors), about
-    40-60 us per call, which is 1-2 % of a MATD3 update at the recipe's sizes. The first step (which
-    creates the state) and any other optimiser configuration go through ``opt.step()``.
+    per-call work (step hooks, a profiler range, grad-mode switching, regrouping the tensors). The first
+    step (which creates the state) and any other optimiser configuration go through ``opt.step()``.
     """
     group = opt.param_groups[0]
     params = [p for p in group["params"] if p.grad is not None]
     states = [opt.state.get(p) for p in params]
     if (len(opt.param_groups) != 1 or not group["fused"] or group["amsgrad"] or group["capturable"]
-            or group["differentiable"] or group["decoupled_weight_decay"] or not all(states)):
+            or group["differentiable"] or group.get("decoupled_weight_decay", False) or not all(states)):
         opt.step()
         return
     beta1, beta2 = group["betas"]
