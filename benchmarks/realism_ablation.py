@@ -41,6 +41,9 @@ VARIANTS: dict[str, dict] = {
     "obs_derived_w64_standard": dict(_STD),
     # from here on, one change at a time to obs_derived_w64_standard
     "std_w96": {**_STD, "unet": {"dim": 96}},
+    "std_w128": {**_STD, "unet": {"dim": 128}},
+    # generate each window's first state and its one-step state differences instead of the states
+    "std_w64_diff": {**_STD, "state_differences": True},
     "std_w64_levels3": {**_STD, "unet": {"dim": 64, "dim_mults": [1, 2, 4]}},
     "std_w64_8k": {**_STD, "fit_steps": 8000},
     # sampling only (the 8000-step model): no churn at all, or churn only below sigma = S_max, so that
@@ -68,6 +71,8 @@ CHANGES = {
     "w64_standard": "w64 + z-score normaliser (49 channels)",
     "obs_derived_w64_standard": "obs_derived_w64 + z-score normaliser",
     "std_w96": "obs_derived_w64_standard + width 96",
+    "std_w128": "obs_derived_w64_standard + width 128",
+    "std_w64_diff": "obs_derived_w64_standard + one-step state differences generated instead of states",
     "std_w64_levels3": "obs_derived_w64_standard + a third level (1, 2, 4)",
     "std_w64_8k": "obs_derived_w64_standard + 8000 steps",
     "std_w64_8k_ode": "std_w64_8k sampled without churn",

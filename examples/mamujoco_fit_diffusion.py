@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 
 from torchrl_coda.cli import check_vault, config_from_args, user_errors
+from torchrl_coda.diffusion.fitting import FitDiverged
 from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig, fit_or_load_diffusion
 from torchrl_coda.utils import resolve_device
 
@@ -33,5 +34,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    with user_errors():  # a vault with truncated files: one line, not a traceback
+    with user_errors(extra=(FitDiverged,)):  # a vault with truncated files, a diverged fit: one line
         main()

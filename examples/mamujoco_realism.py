@@ -1,6 +1,8 @@
-"""How real are a model's 2HalfCheetah windows? The realism report, judged by the simulator.
+"""How real are a model's MaMuJoCo windows? The realism report, judged by the simulator.
 
     python examples/mamujoco_realism.py --model runs/mamujoco/diffusion/Replay.pt --out outputs/realism --check
+    python examples/mamujoco_realism.py --scenario 4ant --vault ../shared/datasets/mamujoco/4ant.vlt \
+        --model runs/mamujoco_4ant/diffusion/Replay.pt --out outputs/realism_4ant --check
 
 Samples ``--windows`` unguided windows from each of ``--seeds`` and runs the realism report on them and,
 as its floor, on real windows of the held-out episodes: one-step re-simulation in MuJoCo
@@ -9,7 +11,9 @@ state, lag-1 autocorrelation and step sizes per state channel, per-channel Wasse
 and novelty against the training windows. ``--policies Good Medium`` adds pools guided by the
 vault's behaviour actors at each of ``--scales``. Writes ``realism.json`` and ``realism.png`` to
 ``--out``; with ``--check`` it exits 1 when the unguided windows' mean over the seeds misses a
-threshold (:class:`~torchrl_coda.realism.RealismThresholds`).
+threshold (:class:`~torchrl_coda.realism.RealismThresholds.for_scenario`: 4Ant's kinematic bar is 0.15
+std, 2HalfCheetah's 0.10). A model whose fit record (``<model>.json``) names another scenario, vault
+or dataset, or whose layout is another scenario's, is refused with the field that differs.
 """
 
 from __future__ import annotations
@@ -24,7 +28,8 @@ import torch
 from tqdm.auto import tqdm
 
 from torchrl_coda import PolicyGuidance, TrajectoryDiffusion
-from torchrl_coda.cli import check_vault, config_from_args, user_errors
+from torchrl_coda.cli import check_vault, config_from_args, fail, user_errors
+from torchrl_coda.envs.mamujoco import SCENARIOS
 from torchrl_coda.envs.mamujoco_physics import MuJoCoSimulator, mamujoco_observation_index
 from torchrl_coda.modules.behaviour_actors import load_behaviour_actors
 from torchrl_coda.realism import (
@@ -44,6 +49,8 @@ class RealismConfig:
 
     Args:
         model: the fitted ``TrajectoryDiffusion`` checkpoint.
+        scenario: the MaMuJoCo scenario of the vault (``2halfcheetah``, ``4ant``): its simulator,
+            observation map and thresholds.
         vault: the vault folder the model was fitted on.
         dataset: the vault uid (``Replay``, ``Medium``, ...).
         windows: unguided windows sampled for each seed's report.
@@ -58,6 +65,7 @@ class RealismConfig:
     """
 
     model: str = ""
+    scenario: str = "2halfcheetah"
     vault: str = DEFAULT_VAULT
     dataset: str = "Replay"
     windows: int = 1000
@@ -75,6 +83,8 @@ class RealismConfig:
             raise ValueError("--model is required: the checkpoint of a fitted TrajectoryDiffusion")
         if not Path(self.model).exists():
             raise ValueError(f"--model {self.model!r}: no such file")
+        if self.scenario not in SCENARIOS:
+            raise ValueError(f"--scenario must be one of {sorted(SCENARIOS)}, got {self.scenario!r}")
         if not self.seeds:
             raise ValueError("--seeds needs at least one seed")
         for name in ("windows", "guided_windows", "threads"):
@@ -88,16 +98,21 @@ def main(argv=None) -> dict:
     torch.set_num_threads(cfg.threads)
     t0 = time.perf_counter()
     model = TrajectoryDiffusion.load(cfg.model)
+    try:
+        check_model_matches(cfg, model)
+    except ValueError as err:  # one line and status 2, as for any other bad flag
+        fail(str(err))
+    task, conf = SCENARIOS[cfg.scenario]
     fit, held_out = held_out_split(vault_transitions(cfg.vault, cfg.dataset), cfg.held_out_episodes)
     reference = RealismReference.from_transitions(fit, held_out, model.config.horizon,
-                                                  observation_index=mamujoco_observation_index())
-    simulator = MuJoCoSimulator("HalfCheetah", "2x3")
+                                                  observation_index=mamujoco_observation_index(task, conf))
+    simulator = MuJoCoSimulator(task, conf)
     real = realism_report(reference.held_out_windows, reference, simulator=simulator)
     reports = [realism_report(model.sample(cfg.windows, generator=torch.Generator().manual_seed(seed)), reference,
                               simulator=simulator) for seed in tqdm(cfg.seeds, desc="unguided")]
     headlines = [r.headline() for r in reports]
     mean = {k: sum(h[k] for h in headlines) / len(headlines) for k in headlines[0] if headlines[0][k] is not None}
-    thresholds = RealismThresholds()
+    thresholds = RealismThresholds.for_scenario(cfg.scenario)
     result = {"config": asdict(cfg), "model_config": model.config.to_dict(), "model_layout": model.layout.to_dict(),
               "model_step": model.step, "thresholds": asdict(thresholds), "real": real.summary(),
               "synthetic": reports[0].summary(), "synthetic_headlines": headlines, "synthetic_mean": mean,
@@ -110,6 +125,7 @@ def main(argv=None) -> dict:
                                 generator=torch.Generator().manual_seed(cfg.seeds[0] + 1))
             rep = realism_report(pool, reference, simulator=simulator, guidance=guidance, layout=model.layout)
             result["guided"].setdefault(uid, {})[str(scale)] = rep.summary()
+    result["failures"] += guided_failures(result["guided"], thresholds)
     result["seconds"] = time.perf_counter() - t0
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -123,8 +139,53 @@ def main(argv=None) -> dict:
     return result
 
 
-HEADLINE = [("state_error", "state error (std)"), ("reward_error_rel", "reward error / reward std"),
-            ("observation_mismatch", "obs mismatch (std)"), ("lag1_max_diff", "max lag-1 diff"),
+def guided_failures(guided: dict, thresholds: RealismThresholds) -> list[str]:
+    """Guided pools whose state error exceeds the unguided pool's (lambda 0, same actors and seed) by more
+    than ``guided_ratio_1`` at lambda <= 1 or ``guided_ratio_3`` at lambda <= 3 (one line each)."""
+    from torchrl_coda.realism import RealismReport
+
+    bad = []
+    for uid, pools in guided.items():
+        if "0.0" not in pools:
+            continue
+        base = RealismReport(**pools["0.0"]).headline()["state_error"]
+        for scale, rep in pools.items():
+            lam = float(scale)
+            limit = thresholds.guided_ratio_1 if lam <= 1 else thresholds.guided_ratio_3 if lam <= 3 else None
+            ratio = RealismReport(**rep).headline()["state_error"] / base
+            if limit is not None and ratio > limit:
+                bad.append(f"guided by {uid} at lambda {scale}: state error {ratio:.3g} x the unguided pool's, needs <= {limit}")
+    return bad
+
+
+def check_model_matches(cfg: RealismConfig, model: TrajectoryDiffusion) -> None:
+    """Refuse a model fitted for another scenario, vault or dataset (``ValueError`` naming the field).
+
+    The fit record beside the model (``<model>.json``, written by ``mamujoco_fit_diffusion.py``) names
+    what it was fitted on; without one, the layout still tells the scenario (its state and agent count).
+    """
+    task, conf = SCENARIOS[cfg.scenario]
+    state_dim = MuJoCoSimulator(task, conf).state_dim
+    n_agents = int(conf.split("x")[0])
+    layout = model.layout
+    if (layout.state_dim, layout.n_agents) != (state_dim, n_agents):
+        raise ValueError(f"--model {cfg.model}: its layout has {layout.n_agents} agents and a state of "
+                         f"{layout.state_dim} entries, --scenario {cfg.scenario} has {n_agents} and {state_dim}: "
+                         "the model was fitted for another scenario; pass its --scenario or another --model")
+    record = Path(cfg.model).with_suffix(".json")
+    spec = json.loads(record.read_text()).get("spec") if record.exists() else None
+    if not spec:
+        return
+    asked = {"scenario": cfg.scenario, "vault": Path(cfg.vault).name, "dataset": cfg.dataset}
+    for field, value in asked.items():
+        if field in spec and spec[field] != value:
+            raise ValueError(f"--model {cfg.model} was fitted on {field} {spec[field]!r} (its record {record.name}), "
+                             f"not --{field} {value!r}: pass --{field} {spec[field]} or the model of {value!r}")
+
+
+HEADLINE = [("state_error", "state error (std)"), ("state_error_max_dim", "worst state dim (std)"),
+            ("reward_error_rel", "reward error / reward std"), ("reward_bias_rel", "reward bias / reward std"),
+            ("contact_error_rel", "contact error / state stays"), ("observation_mismatch", "obs mismatch (std)"), ("lag1_max_diff", "max lag-1 diff"),
             ("novelty_ratio", "novelty ratio"), ("w1_mean", "mean W1 (std)")]
 
 
@@ -145,11 +206,14 @@ def markdown_tables(result: dict) -> str:
     lines.append(row("**synthetic, mean**", result["synthetic_mean"]))
     for uid, pools in result["guided"].items():
         lines += ["", f"Pools of {cfg['guided_windows']} windows guided by the {uid} behaviour actors:", "",
-                  "| λ | log-likelihood per action entry | " + " | ".join(label for _, label in HEADLINE[:2]) + " |",
-                  "|---:|---:|---:|---:|"]
+                  "| λ | log-likelihood per action entry | state error (std) | × unguided | reward error / reward std |",
+                  "|---:|---:|---:|---:|---:|"]
+        unguided = RealismReport(**pools["0.0"]).headline()["state_error"] if "0.0" in pools else None
         for scale, rep in pools.items():
             h = RealismReport(**rep).headline()
-            lines.append(f"| {scale} | {h['log_likelihood']:.3f} | {h['state_error']:.3f} | {h['reward_error_rel']:.3f} |")
+            ratio = h["state_error"] / unguided if unguided else float("nan")
+            lines.append(f"| {scale} | {h['log_likelihood']:.3f} | {h['state_error']:.3f} | {ratio:.2f} | "
+                         f"{h['reward_error_rel']:.3f} |")
     return "\n".join(lines) + "\n"
 
 
@@ -163,15 +227,16 @@ def plot_report(result: dict, path: Path) -> None:
     syn, real = result["synthetic"], result["real"]
     fig, axes = plt.subplots(1, 3, figsize=(16, 4))
     dims = range(len(syn["temporal"]["lag1"]))
+    nan = lambda v: [float("nan") if x is None else x for x in v]  # noqa: E731 (constant dims: no std)
     if syn["physics"]:
-        axes[0].bar([d - 0.2 for d in dims], syn["physics"]["state_error_per_dim"], 0.4, label="synthetic")
-        axes[0].bar([d + 0.2 for d in dims], real["physics"]["state_error_per_dim"], 0.4, label="real (held out)")
+        axes[0].bar([d - 0.2 for d in dims], nan(syn["physics"]["state_error_per_dim"]), 0.4, label="synthetic")
+        axes[0].bar([d + 0.2 for d in dims], nan(real["physics"]["state_error_per_dim"]), 0.4, label="real (held out)")
         axes[0].set_title(f"one-step state error (RMS {syn['physics']['state_error_rms']:.3f} std)")
         axes[0].set_xlabel("state dim")
         axes[0].set_ylabel("RMS error / data std")
         axes[0].legend()
-    axes[1].plot(dims, syn["temporal"]["lag1"], "o-", label="synthetic")
-    axes[1].plot(dims, syn["temporal"]["data_lag1"], "s--", label="data")
+    axes[1].plot(dims, nan(syn["temporal"]["lag1"]), "o-", label="synthetic")
+    axes[1].plot(dims, nan(syn["temporal"]["data_lag1"]), "s--", label="data")
     axes[1].set_title("lag-1 autocorrelation per state channel")
     axes[1].set_xlabel("state dim")
     axes[1].legend()

@@ -194,6 +194,16 @@ def test_realism_example_writes_json_and_png_and_checks(tmp_path):
     bad = subprocess.run(script + ["--model", str(tmp_path / "absent.pt")], cwd=repo, env=envvars,
                          capture_output=True, text=True, timeout=120)
     assert bad.returncode == 2 and "no such file" in bad.stderr and "Traceback" not in bad.stderr
+    # a model fitted for another scenario (its layout), or on another dataset (its fit record)
+    other = subprocess.run(script + args[:6] + ["--scenario", "4ant"], cwd=repo, env=envvars, capture_output=True,
+                           text=True, timeout=120)
+    assert other.returncode == 2 and "fitted for another scenario" in other.stderr and "Traceback" not in other.stderr
+    record = cfg.model_path().with_suffix(".json")
+    info = json.loads(record.read_text())
+    info["spec"]["dataset"] = "Good"
+    record.write_text(json.dumps(info))
+    other = subprocess.run(script + args[:6], cwd=repo, env=envvars, capture_output=True, text=True, timeout=120)
+    assert other.returncode == 2 and "fitted on dataset 'Good'" in other.stderr and "--dataset 'Tiny'" in other.stderr
 
 
 def test_ant_state_replays_and_its_observations_follow_the_map():

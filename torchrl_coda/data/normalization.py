@@ -163,7 +163,9 @@ class StandardNormalizer(nn.Module):
     between channels (a position moves by its velocity times ``dt``) into non-linear ones; an
     affine map keeps them linear. Same interface as :class:`CDFNormalizer` (``fit``, ``forward``,
     ``inverse(z, channels)``, ``fitted``). Its inverse does not clip to the data's range: callers
-    that need bounds (the sampler's action channels) clamp.
+    that need bounds (the sampler's action channels) clamp. A channel that is constant in the data
+    (a contact force of a body that never touches anything) is ``constant``: its inverse is that
+    value exactly, whatever the network outputs.
 
     Args:
         num_channels: C.
@@ -176,7 +178,13 @@ class StandardNormalizer(nn.Module):
         self.channel_dim, self.min_std = channel_dim, min_std
         self.register_buffer("mean", torch.zeros(num_channels, dtype=torch.float64))
         self.register_buffer("std", torch.ones(num_channels, dtype=torch.float64))
+        self.register_buffer("constant", torch.zeros(num_channels, dtype=torch.bool))
         self.register_buffer("fitted", torch.tensor(False))
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):
+        # checkpoints written before constant channels were recorded have no "constant": none were
+        state_dict.setdefault(prefix + "constant", torch.zeros_like(self.constant))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @property
     def num_channels(self) -> int:
@@ -188,7 +196,9 @@ class StandardNormalizer(nn.Module):
         _check_fit_data(data, self.num_channels, "StandardNormalizer")
         d = data.to(torch.float64)
         self.mean.copy_(d.mean(0))
-        self.std.copy_(d.std(0, correction=0).clamp_min(self.min_std))
+        std = d.std(0, correction=0)
+        self.constant.copy_((d == d[:1]).all(0))
+        self.std.copy_(std.clamp_min(self.min_std))
         self.fitted.fill_(True)
         return self
 
@@ -210,9 +220,13 @@ class StandardNormalizer(nn.Module):
         return (x - mean) / std
 
     def inverse(self, z: torch.Tensor, channels: slice | None = None) -> torch.Tensor:
-        """``x = mean + std * z``; ``channels`` selects a slice of the channels."""
+        """``x = mean + std * z`` (``mean`` exactly on constant channels); ``channels`` selects a slice."""
         mean, std = self._affine(z, channels)
-        return mean + std * z
+        x = mean + std * z
+        constant = self.constant if channels is None else self.constant[channels]
+        if bool(constant.any()):
+            x = torch.where(constant.reshape(std.shape), mean.expand_as(x), x)
+        return x
 
 
 #: the normalisers a ``DiffusionConfig`` can name

@@ -37,6 +37,10 @@ class DiffusionConfig:
         num_knots: CDF knots per channel.
         normalizer: ``"cdf"`` (the paper's CDF + logit normaliser) or ``"standard"`` (per-channel
             z-score, which keeps linear links between channels linear).
+        state_differences: generate each window's first state and its one-step state differences
+            ``(z_t - z_{t-1}) / sd`` instead of the states (normalised units;
+            :mod:`torchrl_coda.data.state_differences`); the physics ``s_{t+1} - s_t`` is then
+            what the network outputs. Needs a state.
         sample_batch_size: trajectories per sampler call (bounds memory).
         trace_sampling: replay the sampler's denoiser calls from a TorchScript trace for batches of
             ``trace_min_batch`` trajectories or more (bit-equal outputs, less Python per call;
@@ -63,6 +67,7 @@ class DiffusionConfig:
     ema_decay: float = 0.999
     num_knots: int = 1024
     normalizer: str = "cdf"
+    state_differences: bool = False
     sample_batch_size: int = 4096
     trace_sampling: bool = True
     trace_min_batch: int = 256

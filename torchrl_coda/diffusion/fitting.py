@@ -28,6 +28,23 @@ __all__ = ["CHECKPOINT_FORMAT", "DEFAULT_FIT_STEPS", "fit_local", "fit_arguments
            "apply_gradients", "learning_rate", "set_learning_rate", "require_model_checkpoint", "restore_generator"]
 
 Condition = Callable[[TensorDictBase, torch.Generator | None], torch.Tensor]
+class FitDiverged(RuntimeError):
+    """A fit that diverged (a non-finite loss, or held-out realism that blew up) and was stopped.
+
+    Nothing was saved at or after ``step``: the checkpoint on disk is the last periodic one before it.
+
+    Attributes:
+        step: the fit step at which it was detected.
+    """
+
+    def __init__(self, step: int, reason: str, checkpoint_path=None):
+        self.step, self.reason = step, reason
+        kept = (f"the last good checkpoint is kept at {os.fspath(checkpoint_path)} (its last periodic save before "
+                f"step {step})" if checkpoint_path is not None else "nothing was saved")
+        super().__init__(f"the diffusion fit diverged at step {step} ({reason}) and was stopped; {kept}. Lower "
+                         "DiffusionConfig.lr or keep grad_clip, then resume from that checkpoint or refit")
+
+
 CHECKPOINT_FORMAT = 2  # 2 adds the training generator's state and the fit target (1 still loads)
 DEFAULT_FIT_STEPS = 10_000
 
@@ -72,9 +89,13 @@ def fit_local(
         for _ in bar:
             value = train_step(model, condition, generator)
             losses.append(value)
+            if not math.isfinite(value):  # never saved: the checkpoint on disk stays the last good one
+                raise FitDiverged(model.step, f"loss {value}", checkpoint_path)
             try:
                 if callback is not None:
                     callback(model.step, value)
+            except FitDiverged as err:  # raised by a monitor: name the checkpoint that is kept
+                raise FitDiverged(err.step, err.reason, checkpoint_path) from None
             except KeyboardInterrupt:
                 if checkpoint_path is not None:
                     model.save(checkpoint_path)
@@ -139,7 +160,7 @@ def draw_batch(model, condition: Condition | None, generator: torch.Generator | 
     starts, norm, raw = model._data["starts"], model._data["norm"], model._data["raw"]
     b = model.config.batch_size if batch_size is None else batch_size
     pick = randint(starts.numel(), (b,), generator, device=dev)
-    x = gather_windows(norm, starts[pick], h)
+    x = model.to_coordinates(gather_windows(norm, starts[pick], h))
     cond = mask = None
     if condition is not None:
         windows = model.layout.from_channels(gather_windows(raw, starts[pick], h))

@@ -22,7 +22,8 @@ from tensordict import TensorDict
 
 from torchrl_coda.data.keys import TransitionKeys
 from torchrl_coda.data.normalization import make_normalizer
-from torchrl_coda.data.trajectories import TrajectoryLayout
+from torchrl_coda.data.state_differences import StateDifferences, WindowCodec
+from torchrl_coda.data.trajectories import TrajectoryLayout, gather_windows
 from torchrl_coda.diffusion.config import DiffusionConfig
 from torchrl_coda.diffusion.distributed import fit_distributed
 from torchrl_coda.diffusion.ema import make_ema
@@ -49,7 +50,9 @@ from torchrl_coda.utils import randn, resolve_device
 LOGGER = logging.getLogger("torchrl_coda")
 
 # config entries that fix the weights' shapes: a checkpoint must agree on them to be loaded
-ARCHITECTURE_KEYS = ("horizon", "unet", "cond_dim", "num_knots", "normalizer")
+ARCHITECTURE_KEYS = ("horizon", "unet", "cond_dim", "num_knots", "normalizer", "state_differences")
+#: windows the state-difference coordinates are fitted on (an even stride over all windows)
+DIFFERENCE_FIT_WINDOWS = 20_000
 
 
 class TrajectoryDiffusion(torch.nn.Module):
@@ -82,6 +85,8 @@ class TrajectoryDiffusion(torch.nn.Module):
         c = layout.num_channels
         sd = sigma_data or self.config.sigma_data or math.pi / math.sqrt(3.0)
         self.normalizer = make_normalizer(self.config.normalizer, c, self.config.num_knots)
+        # the network's coordinates: normalised channels, or first state + one-step differences
+        self.coords = StateDifferences(layout.slice("state")) if self.config.state_differences and layout.state_dim else None
         with torch.random.fork_rng(devices=[], enabled=seed is not None):
             if seed is not None:  # weight initialisation from its own seed, global RNG untouched
                 torch.manual_seed(seed)
@@ -138,6 +143,18 @@ class TrajectoryDiffusion(torch.nn.Module):
     def device(self) -> torch.device:
         return self.normalizer.fitted.device
 
+    @property
+    def codec(self):
+        """Raw ``[B, C, H]`` windows <-> the network's coordinates: the normaliser, followed by the
+        state-difference coordinates when ``config.state_differences`` (:class:`WindowCodec`).
+        ``forward(x)`` / ``inverse(z, channels)``, the interface policy guidance reads."""
+        return self.normalizer if self.coords is None else WindowCodec(self.normalizer, self.coords)
+
+    def to_coordinates(self, z: torch.Tensor) -> torch.Tensor:
+        """Normalised windows ``[B, C, H]`` -> the network's coordinates (the identity without
+        state differences)."""
+        return z if self.coords is None else self.coords(z)
+
     # ------------------------------------------------------------------ data
     def prepare_data(self, data) -> None:
         """Validate offline transitions, fit the normaliser (once) and index the windows.
@@ -159,8 +176,13 @@ class TrajectoryDiffusion(torch.nn.Module):
         if first:
             self.normalizer.fit(flat)
         z = self.normalizer(flat.T).T.contiguous()  # the normalised data, computed once
-        if first and self.config.sigma_data is None:  # sigma_data is measured with the normaliser's fit
-            sd = float(z.std())
+        seen = z
+        if self.coords is not None and not bool(self.coords.fitted):  # differences never cross an episode
+            stride = max(1, starts.numel() // DIFFERENCE_FIT_WINDOWS)
+            self.coords.fit(gather_windows(z, starts.to(z.device)[::stride], h))
+            seen = self.coords(gather_windows(z, starts.to(z.device)[::stride], h))
+        if first and self.config.sigma_data is None:  # sigma_data: the std of what the network sees
+            sd = float(seen.std())
             self.denoiser.sigma_data.fill_(sd if sd > 1e-3 else 1.0)
             self.ema.module.sigma_data.fill_(float(self.denoiser.sigma_data))
         self._data = {"raw": flat, "norm": z, "starts": starts.to(self.device)}
@@ -265,7 +287,8 @@ class TrajectoryDiffusion(torch.nn.Module):
         use_ema: bool = True,
         normalized: bool = False,
     ) -> torch.Tensor:
-        """Sample ``[n, C, H]`` trajectories (original units unless ``normalized``).
+        """Sample ``[n, C, H]`` trajectories (original units; ``normalized``: the network's coordinates,
+        :attr:`codec`).
 
         ``generator`` may live on the CPU for a CUDA model: latents and churn noise are drawn
         on the generator's device and moved, so a seed gives the same noise on every device.
@@ -291,7 +314,8 @@ class TrajectoryDiffusion(torch.nn.Module):
             net = AutocastDenoiser(net, self.config.autocast, self.device)
         elif self.config.trace_sampling:  # the same ops replayed from a trace (bit-equal), see traced.py
             net = sampling_denoiser(net, self.config.trace_min_batch)
-        hook = guidance.step_hook(self.layout, self.normalizer) if guidance is not None else None
+        codec = self.codec
+        hook = guidance.step_hook(self.layout, codec) if guidance is not None else None
         out = []
         c, h = self.layout.num_channels, self.config.horizon
         for lo in range(0, n, self.config.sample_batch_size):
@@ -303,7 +327,7 @@ class TrajectoryDiffusion(torch.nn.Module):
             latents = randn((b, c, h), generator, device=self.device)
             z = heun_sampler(den, latents, sigmas, S_churn=s.S_churn, S_min=s.S_min,
                              S_max=s.S_max, S_noise=s.S_noise, generator=generator, step_hook=hook)
-            out.append(z if normalized else self.normalizer.inverse(z))
+            out.append(z if normalized else codec.inverse(z))
         x = torch.cat(out)
         if not normalized:
             acts = self.layout.action_channels
@@ -330,6 +354,7 @@ class TrajectoryDiffusion(torch.nn.Module):
             "denoiser": self.denoiser.state_dict(),
             "ema": self.ema.state_dict(),
             "normalizer": self.normalizer.state_dict(),
+            "coords": None if self.coords is None else self.coords.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "step": self.step,
             "fit_target": self._fit_target,
@@ -392,6 +417,8 @@ class TrajectoryDiffusion(torch.nn.Module):
             self.denoiser.load_state_dict(state["denoiser"])
             self.ema.load_state_dict(state["ema"])
             self.normalizer.load_state_dict(state["normalizer"])
+            if self.coords is not None:
+                self.coords.load_state_dict(state["coords"])
             if state.get("optimizer") is not None:
                 self.optimizer.load_state_dict(state["optimizer"])
         except (RuntimeError, KeyError, ValueError) as err:

@@ -14,9 +14,9 @@ from torchrl_coda.diffusion.loss import edm_loss
 
 
 def normalised_windows(model, windows: TensorDictBase) -> torch.Tensor:
-    """``[n, C, H]`` normalised channels of real windows ``[n, H]`` in the model's layout."""
+    """``[n, C, H]`` real windows ``[n, H]`` in the network's coordinates (the model's ``codec``)."""
     x = model.layout.to_channels(windows.exclude(MASK).to(model.device))
-    return model.normalizer(x)
+    return model.codec(x)
 
 
 @torch.no_grad()

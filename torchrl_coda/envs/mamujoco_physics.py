@@ -94,6 +94,8 @@ class MuJoCoSimulator:
         model = self.env.model
         self.nq, self.nv, self.skip = model.nq, model.nv, SIMULATOR_LAYOUTS[scenario]
         self.state_dim = int(np.prod(self.env.observation_space.shape))
+        #: leading state entries that are qpos / qvel (the rest, Ant's contact forces, are outputs)
+        self.kinematic_dim = self.nq - self.skip + self.nv
         self.action_sizes = [int(np.prod(self._penv.action_space(a).shape)) for a in self.agents]
         self.action_dim = max(self.action_sizes)
 

@@ -9,6 +9,13 @@ with the window's own ``s_{t+1}`` and ``r_t``::
 
 Real windows give 0 up to float32 rounding (the floor); the simulator only judges, it never
 generates or repairs a window.
+
+Which dimensions a figure averages (:func:`scored_dims`): the headline ``state_error`` is the RMS
+over the *kinematic* dimensions (``qpos``/``qvel``: all 17 of HalfCheetah's, the first 27 of
+Ant's) that vary in the data. Ant's 78 contact forces are outputs of a step and get their own
+figure (``contact_error_rms``, judged against "the state stays where it is"); a dimension that is
+constant in the data (a body that never touches anything) has no std to be measured in, and is
+reported by its largest absolute error instead (``constant_abs_error_max``, raw units).
 """
 
 from __future__ import annotations
@@ -66,27 +73,57 @@ def physics_errors(windows: TensorDictBase, simulator, state_std: torch.Tensor,
     result = simulator.step(state, action)
     sim_next = torch.as_tensor(result.next_state, dtype=torch.float64)
     sim_reward = torch.as_tensor(result.reward, dtype=torch.float64)
-    err = (sim_next - nxt.cpu()) / state_std.double().cpu()
-    return {"state_error": err, "reward_error": sim_reward - reward.cpu(), "transitions": int(flat.shape[0])}
+    diff = sim_next - nxt.cpu()
+    return {"state_error": diff / state_std.double().cpu(), "state_abs_error": diff,
+            "reward_error": sim_reward - reward.cpu(), "transitions": int(flat.shape[0])}
 
 
-def summarise_physics(errors: dict, reward_std: float) -> dict:
-    """RMS, median and p99 of the state error (over dims and transitions), per-dim RMS, reward error."""
+def scored_dims(constant: torch.Tensor, kinematic_dim: int | None = None) -> dict[str, torch.Tensor]:
+    """``{"kinematic", "contact", "constant"}`` boolean masks ``[S]`` over the state's dimensions.
+
+    Args:
+        constant: ``[S]`` bool, the dimensions constant in the data (:attr:`RealismReference.state_constant`).
+        kinematic_dim: leading qpos/qvel entries (``MuJoCoSimulator.kinematic_dim``; ``None``: all).
+    """
+    constant = constant.bool().cpu()
+    kinematic = torch.arange(constant.numel()) < (constant.numel() if kinematic_dim is None else kinematic_dim)
+    return {"kinematic": kinematic & ~constant, "contact": ~kinematic & ~constant, "constant": constant}
+
+
+def summarise_physics(errors: dict, reward_std: float, constant: torch.Tensor | None = None,
+                      kinematic_dim: int | None = None) -> dict:
+    """The physics section: state error RMS / median / p99 over the kinematic dims that vary, its
+    largest per-dim RMS, per-dim RMS (``None`` for constant dims), contact forces apart, the constant
+    dims' largest absolute error, and the reward's error and bias (:func:`scored_dims`)."""
     e, r = errors["state_error"], errors["reward_error"]
     if e.shape[0] == 0:
         raise ValueError("no transition of the windows has a known successor: nothing to re-simulate")
-    per_transition = e.pow(2).mean(-1).sqrt()
-    rms = float(e.pow(2).mean().sqrt())
+    dims = scored_dims(torch.zeros(e.shape[1], dtype=torch.bool) if constant is None else constant, kinematic_dim)
+    kin = e[:, dims["kinematic"]]
+    per_transition = kin.pow(2).mean(-1).sqrt()
+    per_dim = e.pow(2).mean(0).sqrt()
+    kin_dims = dims["kinematic"].nonzero().flatten()
+    worst = int(kin_dims[per_dim[kin_dims].argmax()])
     reward_rms = float(r.pow(2).mean().sqrt())
-    return {
-        "state_error_rms": rms,
+    out = {
+        "state_error_rms": float(kin.pow(2).mean().sqrt()),
         "state_error_median": float(per_transition.median()),
         "state_error_p99": float(torch.quantile(per_transition, 0.99)),
-        "state_error_per_dim": e.pow(2).mean(0).sqrt().tolist(),
+        "state_error_per_dim": [None if c else float(v) for v, c in zip(per_dim, dims["constant"])],
+        "state_error_max_dim": float(per_dim[worst]),
+        "state_error_worst_dim": worst,
         "reward_error_rms": reward_rms,
         "reward_error_rel": reward_rms / reward_std,
+        # mean of (window's reward - simulator's): > 0 when synthetic rewards are too high
+        "reward_bias_rel": float(-r.mean()) / reward_std,
         "transitions": errors["transitions"],
     }
+    if bool(dims["contact"].any()):
+        out["contact_error_rms"] = float(e[:, dims["contact"]].pow(2).mean().sqrt())
+    if bool(dims["constant"].any()):
+        out["constant_dims"] = int(dims["constant"].sum())
+        out["constant_abs_error_max"] = float(errors["state_abs_error"][:, dims["constant"]].abs().max())
+    return out
 
 
 class PhysicsRealism:
@@ -101,12 +138,16 @@ class PhysicsRealism:
         simulator: a :class:`~torchrl_coda.envs.mamujoco_physics.MuJoCoSimulator`.
         layout: the model's channel layout (reads the windows out of the channels).
         state_std: ``[S]`` per-dimension std of the data's state.
+        constant: ``[S]`` bool, dims constant in the data (left out, as the report leaves them;
+            ``None``: none). Only the simulator's kinematic dims are scored, as in the report.
     """
 
-    def __init__(self, simulator, layout, state_std: torch.Tensor):
+    def __init__(self, simulator, layout, state_std: torch.Tensor, constant: torch.Tensor | None = None):
         if not layout.state_dim:
             raise ValueError("physics realism needs a layout with a global state (state_dim > 0)")
         self.simulator, self.layout, self.state_std = simulator, layout, state_std
+        constant = torch.zeros(layout.state_dim, dtype=torch.bool) if constant is None else constant
+        self.scored = scored_dims(constant, getattr(simulator, "kinematic_dim", None))["kinematic"]
 
     def _squared(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``([B, H] squared error per step (mean over dims; 0 where unknown), [B, H] valid)``."""
@@ -114,7 +155,7 @@ class PhysicsRealism:
         valid = known_successor(windows).cpu()  # [B, H]
         err = physics_errors(windows, self.simulator, self.state_std, self.layout.keys)["state_error"]
         per_step = torch.zeros(valid.shape, dtype=torch.float64)
-        per_step[valid] = err.pow(2).mean(-1)
+        per_step[valid] = err[:, self.scored].pow(2).mean(-1)
         return per_step, valid
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:

@@ -1,7 +1,9 @@
 """``RealismReference``: what windows are judged against, computed once from the data.
 
-It holds the fit data's per-dimension state std (the unit of every state error), the per-step
-reward std, the data's lag-1 autocorrelations, step sizes and marginals, a bank of training
+It holds the fit data's per-dimension state std (the unit of every state error) and which
+dimensions are constant (no unit: judged by their absolute error), the per-step reward std,
+"the state stays where it is" and "an unrelated state" as one-step predictions of the held-out
+windows (the scale of the errors), the data's lag-1 autocorrelations, step sizes and marginals, a bank of training
 windows and the held-out windows' nearest-neighbour distances to it (the novelty scale), and,
 where the env has one, the observation map (checked on the data when the reference is built).
 """
@@ -47,6 +49,32 @@ def window_features(windows: TensorDictBase, keys: TransitionKeys, mean: torch.T
     return (x - mean) / std
 
 
+def check_map_fits(index: list, obs: torch.Tensor, state_dim: int, keys: TransitionKeys) -> None:
+    """``ValueError`` naming the field when an observation map ``[N][O]`` has another shape than the data's
+    observations ``[T, N, O]`` or points past their state (e.g. a 4Ant vault read with 2HalfCheetah's map)."""
+    rows = [len(r) for r in index]
+    n, o = obs.shape[-2], obs.shape[-1]
+    if len(rows) != n or set(rows) != {o} or max(max(r) for r in index) >= state_dim:
+        raise ValueError(
+            f"the observation map is [{len(rows)}][{max(rows)}] over a state of at least "
+            f"{max(max(r) for r in index) + 1} entries, but field {keys.observation!r} is [N={n}, O={o}] with a "
+            f"state of {state_dim}: pass the map of the env that made the data "
+            "(mamujoco_observation_index(scenario, agent_conf), e.g. ('Ant', '4x2') for 4Ant)"
+        )
+
+
+def naive_squared_errors(windows: TensorDictBase, keys: TransitionKeys, state_std: torch.Tensor) -> dict:
+    """Per-dim mean squared one-step error ``[S]`` (data std) of two guesses on real windows, for scale."""
+    state, nxt = windows.get(keys.state).double().cpu(), windows.get(keys.next_state).double().cpu()
+    known = torch.ones(windows.shape, dtype=torch.bool)
+    if "next_missing" in windows.keys():
+        known = ~windows.get("next_missing").reshape(windows.shape).bool().cpu()
+    state, nxt = state[known], nxt[known]
+    shuffled = nxt[torch.roll(torch.arange(nxt.shape[0]), nxt.shape[0] // 2)]
+    sq = lambda e: (e / state_std).pow(2).mean(0)  # noqa: E731
+    return {"state_stays": sq(nxt - state), "unrelated_state": sq(nxt - shuffled)}
+
+
 @dataclass
 class RealismReference:
     """Statistics of the real data for :func:`~torchrl_coda.realism.report.realism_report`.
@@ -70,6 +98,12 @@ class RealismReference:
     held_out_nn: torch.Tensor
     held_out_windows: TensorDictBase
     observation_index: list | None = None
+    state_constant: torch.Tensor | None = None
+    naive_sq_error: dict | None = None
+
+    def __post_init__(self):
+        if self.state_constant is None:
+            self.state_constant = torch.zeros(self.state_std.numel(), dtype=torch.bool)
 
     @classmethod
     def from_transitions(cls, fit: TensorDictBase, held_out: TensorDictBase, horizon: int, *,
@@ -94,9 +128,11 @@ class RealismReference:
         if keys.state is None or keys.state not in fit.keys():
             raise KeyError(f"the realism reference needs the global state {keys.state or 'state'!r} in the data")
         state = fit.get(keys.state).double().cpu()
+        constant = (state == state[:1]).all(0)
         state_std = state.std(0).clamp_min(1e-6)
         reward = fit.get(keys.reward)[..., 0].mean(-1).double()
         if observation_index is not None:
+            check_map_fits(observation_index, fit.get(keys.observation), state.shape[-1], keys)
             err = observation_mismatch(fit.get(keys.observation).double().cpu(), state, observation_index, state_std)
             if float(err.abs().max()) > 1e-4:
                 worst = int(err.abs().max(0).values.argmax())
@@ -123,8 +159,14 @@ class RealismReference:
             data_marginals=stats.reshape(-1, stats.shape[-1]),
             bank=bank.flatten(1).float(),
             held_out_nn=nearest_neighbour_distance(held_feats.flatten(1), bank.flatten(1)),
-            held_out_windows=held, observation_index=observation_index,
+            held_out_windows=held, observation_index=observation_index, state_constant=constant,
+            naive_sq_error=naive_squared_errors(held, keys, state_std),
         )
+
+    def naive_errors(self, dims: torch.Tensor) -> dict:
+        """RMS one-step error (data std) over ``dims`` ``[S]`` bool of "the state stays where it is"
+        (``s_{t+1} = s_t``) and "an unrelated state" (``s_{t+1}`` of another held-out window)."""
+        return {k: float(v[dims].mean().sqrt()) for k, v in self.naive_sq_error.items()}
 
     @property
     def state_dim(self) -> int:

@@ -3,8 +3,10 @@
 Sections (each a dict in :meth:`RealismReport.summary`):
 
 * ``physics`` (with a simulator): one-step re-simulation, state error RMS / median / p99 and per
-  dim in data std, reward error RMS in reward units and relative to the per-step reward std
-  (:mod:`torchrl_coda.realism.physics`);
+  dim in data std over the kinematic dimensions that vary in the data, contact forces (Ant) apart
+  beside "the state stays where it is" and "an unrelated state", constant dimensions by their
+  absolute error, reward error RMS and bias (mean signed error) relative to the per-step reward
+  std (:mod:`torchrl_coda.realism.physics`);
 * ``consistency`` (with an observation map): each agent's observation against its state entries;
 * ``temporal``: lag-1 autocorrelation per state channel against the data's (pooled over windows,
   the thresholded one; and within windows, each window's mean removed), step-size ratios;
@@ -22,10 +24,11 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
+import torch
 from tensordict import TensorDictBase
 
 from torchrl_coda.diffusion.guidance import pool_log_likelihood
-from torchrl_coda.realism.physics import physics_errors, summarise_physics
+from torchrl_coda.realism.physics import physics_errors, scored_dims, summarise_physics
 from torchrl_coda.realism.reference import RealismReference, window_features
 from torchrl_coda.realism.statistics import (
     lag1_autocorrelation,
@@ -41,19 +44,39 @@ from torchrl_coda.realism.statistics import (
 class RealismThresholds:
     """Pass marks of a generator (unguided windows; units as in the module docstring).
 
+    The defaults are 2HalfCheetah's bar; :meth:`for_scenario` gives 4Ant's (kinematic part 0.15).
+
     Args:
-        state_error: max one-step state error RMS (data std).
+        state_error: max one-step state error RMS over the kinematic dims (data std).
+        state_error_dim: max one-step state error RMS of any one kinematic dim (data std).
         reward_error: max reward error RMS as a fraction of the per-step reward std.
+        reward_bias: max |mean signed reward error| as a fraction of the per-step reward std.
+        contact_error: max contact-force error RMS as a fraction of "the state stays where it
+            is"'s on the same dims (scenarios with contact forces in the state).
         observation_mismatch: max observation-vs-state RMS (data std).
         lag1: max |lag-1 autocorrelation - the data's| on every state channel.
         novelty_ratio: min median-NN ratio against held-out real windows.
+        guided_ratio_1: max state error of a policy-guided pool at lambda <= 1, as a multiple of the
+            unguided pool's (same actors, same seed; ``examples/mamujoco_realism.py --policies``).
+        guided_ratio_3: the same at 1 < lambda <= 3.
     """
 
-    state_error: float = 0.25
-    reward_error: float = 0.25
+    state_error: float = 0.10
+    state_error_dim: float = 0.20
+    reward_error: float = 0.10
+    reward_bias: float = 0.02
+    contact_error: float = 0.5
     observation_mismatch: float = 0.05
     lag1: float = 0.1
     novelty_ratio: float = 0.9
+    guided_ratio_1: float = 1.1
+    guided_ratio_3: float = 1.5
+
+    @classmethod
+    def for_scenario(cls, scenario: str) -> "RealismThresholds":
+        """The bar of a named scenario (``"2halfcheetah"``, ``"4ant"``): 4Ant's kinematic state error is
+        0.15 std (its 27 qpos/qvel entries under 8 actuators and contacts), every other mark as the defaults."""
+        return cls(state_error=0.15) if scenario == "4ant" else cls()
 
 
 @dataclass
@@ -76,7 +99,11 @@ class RealismReport:
         out = {}
         if self.physics:
             out["state_error"] = self.physics["state_error_rms"]
+            out["state_error_max_dim"] = self.physics.get("state_error_max_dim")
             out["reward_error_rel"] = self.physics["reward_error_rel"]
+            out["reward_bias_rel"] = self.physics.get("reward_bias_rel")
+            if "contact_error_rel" in self.physics:
+                out["contact_error_rel"] = self.physics["contact_error_rel"]
         if self.consistency:
             out["observation_mismatch"] = self.consistency["rms"]
         out["lag1_max_diff"] = self.temporal.get("lag1_max_abs_diff")
@@ -94,7 +121,9 @@ class RealismReport:
 def threshold_failures(headline: dict, thresholds: RealismThresholds | None = None) -> list[str]:
     """The thresholds that headline numbers (one report's, or a mean over seeds) miss, one line each."""
     t = thresholds or RealismThresholds()
-    checks = [("state_error", t.state_error, "<="), ("reward_error_rel", t.reward_error, "<="),
+    checks = [("state_error", t.state_error, "<="), ("state_error_max_dim", t.state_error_dim, "<="),
+              ("reward_error_rel", t.reward_error, "<="), ("reward_bias_rel", t.reward_bias, "|<=|"),
+              ("contact_error_rel", t.contact_error, "<="),
               ("observation_mismatch", t.observation_mismatch, "<="), ("lag1_max_diff", t.lag1, "<="),
               ("novelty_ratio", t.novelty_ratio, ">=")]
     bad = []
@@ -102,8 +131,9 @@ def threshold_failures(headline: dict, thresholds: RealismThresholds | None = No
         value = headline.get(name)
         if value is None:
             continue
-        if not (value <= limit if op == "<=" else value >= limit):
-            bad.append(f"{name} = {value:.4g}, needs {op} {limit}")
+        ok = {"<=": value <= limit, ">=": value >= limit, "|<=|": abs(value) <= limit}[op]
+        if not ok:
+            bad.append(f"{name} = {value:.4g}, needs {op} {limit}".replace("|<=|", "|.| <="))
     return bad
 
 
@@ -133,8 +163,16 @@ def realism_report(windows: TensorDictBase, reference: RealismReference, *, simu
         raise KeyError(f"the windows have no global state {keys.state!r}: the realism report needs it")
     report = RealismReport(windows=int(windows.shape[0]))
     if simulator is not None:
+        kinematic_dim = getattr(simulator, "kinematic_dim", None)
         report.physics = summarise_physics(physics_errors(windows, simulator, reference.state_std, keys),
-                                           reference.reward_std)
+                                           reference.reward_std, reference.state_constant, kinematic_dim)
+        if reference.naive_sq_error is not None:  # the scale: two guesses on the held-out windows
+            dims = scored_dims(reference.state_constant, kinematic_dim)
+            report.physics["naive_kinematic"] = reference.naive_errors(dims["kinematic"])
+            if "contact_error_rms" in report.physics:
+                naive = reference.naive_errors(dims["contact"])
+                report.physics["naive_contact"] = naive
+                report.physics["contact_error_rel"] = report.physics["contact_error_rms"] / max(naive["state_stays"], 1e-12)
     if reference.observation_index is not None:
         err = observation_mismatch(windows.get(keys.observation).double().cpu(),
                                    windows.get(keys.state).double().cpu(), reference.observation_index,
@@ -143,13 +181,15 @@ def realism_report(windows: TensorDictBase, reference: RealismReference, *, simu
     feats = window_features(windows, keys, reference.feature_mean, reference.feature_std)
     s = reference.state_dim
     lag1 = lag1_autocorrelation(feats)
-    diff = (lag1 - reference.data_lag1)[:s]
+    constant = reference.state_constant.cpu()  # no autocorrelation: left out, listed as None
+    diff = torch.where(constant, 0.0, (lag1 - reference.data_lag1)[:s]).nan_to_num(0.0)
+    listed = lambda v: [None if c else float(x) for x, c in zip(v[:s], constant)]  # noqa: E731
     report.temporal = {
-        "lag1": lag1[:s].tolist(), "data_lag1": reference.data_lag1[:s].tolist(),
+        "lag1": listed(lag1), "data_lag1": listed(reference.data_lag1),
         "lag1_max_abs_diff": float(diff.abs().max()), "lag1_worst_channel": reference.feature_names[int(diff.abs().argmax())],
-        "lag1_within": lag1_within_windows(feats)[:s].tolist(),
-        "data_lag1_within": reference.data_lag1_within[:s].tolist(),
-        "step_std_ratio": (step_std(feats) / reference.data_step_std.clamp_min(1e-9))[:s].tolist(),
+        "lag1_within": listed(lag1_within_windows(feats)),
+        "data_lag1_within": listed(reference.data_lag1_within),
+        "step_std_ratio": listed(step_std(feats) / reference.data_step_std.clamp_min(1e-9)),
     }
     w1 = wasserstein_1d(feats.reshape(-1, feats.shape[-1]), reference.data_marginals)
     report.marginal = {"w1": w1.tolist(), "w1_mean": float(w1.mean()), "w1_max": float(w1.max()),

@@ -8,7 +8,10 @@
 2. every ``diffusion_realism_every`` fit steps, the held-out episodes' validation loss and the
    realism report of ``diffusion_realism_windows`` unguided windows (physics re-simulation,
    observation map, temporal statistics, novelty) go to a TorchRL ``CSVLogger``
-   (``<model>_fit/csv``), to ``<model>_fit.json`` and to the plot ``<model>_fit.png``;
+   (``<model>_fit/csv``), to ``<model>_fit.json`` and to the plot ``<model>_fit.png``; a fit whose
+   loss goes non-finite or whose held-out realism blows up (:func:`diverged`) stops with
+   :class:`~torchrl_coda.diffusion.fitting.FitDiverged`, naming the step, with the last good
+   checkpoint kept (never a silent fallback to another model);
 3. at the end, the full report on 1000 windows is written with the fit's record (``<model>.json``),
    which every run summary carries;
 4. a model at the path is loaded only if its recorded fit spec (:func:`fit_spec`: the diffusion
@@ -20,6 +23,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from pathlib import Path
 
@@ -27,6 +31,7 @@ import torch
 
 from torchrl_coda.data.datasets import open_vault
 from torchrl_coda.diffusion.config import DiffusionConfig
+from torchrl_coda.diffusion.fitting import FitDiverged
 from torchrl_coda.diffusion.loss import EDMLossConfig
 from torchrl_coda.diffusion.model import TrajectoryDiffusion
 from torchrl_coda.diffusion.sampler import HeunSamplerConfig
@@ -41,6 +46,8 @@ from torchrl_coda.utils import resolve_device
 
 FIT_SEED = 12345  # weight initialisation and batch stream: the same model whichever run fits it
 REPORT_WINDOWS = 1000
+#: the adaptive lambda's cap on a probe's state error (data std): the 0.25 bar it was frozen with
+ADAPTIVE_REALISM_MAX = 0.25
 
 
 def diffusion_config(cfg) -> DiffusionConfig:
@@ -91,6 +98,30 @@ def check_fit_spec(path: Path, saved: dict | None, wanted: dict) -> None:
         )
 
 
+#: held-out realism "blew up": a state error this many times the best one so far, and at least
+#: ``DIVERGED_STATE_ERROR`` data std (an unrelated state is about 1.4 std from the next one)
+DIVERGED_FACTOR, DIVERGED_STATE_ERROR = 3.0, 1.0
+
+
+def diverged(entry: dict, previous: list[float]) -> str | None:
+    """Why a fit monitor's ``entry`` says the fit diverged (``None``: it did not).
+
+    A non-finite validation loss or state error, or a state error above both ``DIVERGED_FACTOR`` x
+    the best of the ``previous`` entries and ``DIVERGED_STATE_ERROR``.
+    """
+    val, err = entry.get("val_loss"), entry.get("state_error")
+    if val is not None and not math.isfinite(val):
+        return f"held-out validation loss {val}"
+    if err is None:
+        return None
+    if not math.isfinite(err):
+        return f"held-out state error {err}"
+    if previous and err > max(DIVERGED_FACTOR * min(previous), DIVERGED_STATE_ERROR):
+        return (f"held-out one-step state error {err:.3g} std, over {DIVERGED_FACTOR:g} x the best so far "
+                f"({min(previous):.3g}) and {DIVERGED_STATE_ERROR:g}")
+    return None
+
+
 class FitMonitor:
     """Validation loss and realism every ``every`` fit steps (a ``TrajectoryDiffusion.fit`` callback).
 
@@ -117,6 +148,7 @@ class FitMonitor:
                  "denoising_error": denoising_error(self.model, held)}
         windows = self.model.sample(self.windows, generator=torch.Generator().manual_seed(0))
         entry.update(realism_report(windows, self.reference, simulator=self.simulator).headline())
+        previous = [e["state_error"] for e in self.history if e.get("state_error") is not None]
         self.history.append(entry)
         if self.logger is not None:
             for key, value in entry.items():
@@ -124,6 +156,9 @@ class FitMonitor:
                     self.logger.log_scalar(f"fit/{key}", value, step=step)
         if self.on_entry is not None:
             self.on_entry(self.history)
+        reason = diverged(entry, previous)
+        if reason:
+            raise FitDiverged(step, reason)
         return entry
 
     def __call__(self, step: int, loss: float) -> None:
@@ -206,7 +241,7 @@ def fit_or_load_diffusion(cfg, data=None, progress: bool = True) -> tuple[Trajec
             "observations": cfg.diffusion_observations, "normalizer": cfg.diffusion_normalizer,
             "fit_history": monitor.history if monitor is not None else [], "realism": None}
     if reference is not None:
-        info["realism"] = final_realism(model, reference, simulator)
+        info["realism"] = final_realism(model, reference, simulator, thresholds=RealismThresholds.for_scenario(cfg.scenario))
     if monitor is not None and monitor.history:
         plot_fit(monitor.history, path.with_name(path.stem + "_fit.png"))
     record_path.write_text(json.dumps(info, indent=1))
@@ -235,8 +270,9 @@ def adaptive_scale(model: TrajectoryDiffusion, judge) -> AdaptiveScale:
     """``guidance_scale="auto"`` for a MaMuJoCo run: the adaptive lambda, judged by the simulator where there is one.
 
     A lambda is admissible when its probe's one-step state error (:class:`PhysicsRealism`, in the
-    reference's state std) is at most 1.25 x the unguided probe's and at most the generator
-    threshold (0.25 data std). Without a judge (no held-out episodes) or a simulator: the default
+    reference's state std) is at most 1.25 x the unguided probe's and at most
+    :data:`ADAPTIVE_REALISM_MAX` (0.25 data std, the generator bar the rule was set with; the
+    comparison issue owns the rule, so raising :class:`RealismThresholds` does not move it). Without a judge (no held-out episodes) or a simulator: the default
     observation/state check.
 
     Args:
@@ -246,8 +282,8 @@ def adaptive_scale(model: TrajectoryDiffusion, judge) -> AdaptiveScale:
     if judge is None or judge[1] is None:
         return AdaptiveScale()
     reference, simulator = judge
-    realism = PhysicsRealism(simulator, model.layout, reference.state_std)
-    return AdaptiveScale(realism=realism, realism_tolerance=0.25, realism_max=RealismThresholds().state_error)
+    realism = PhysicsRealism(simulator, model.layout, reference.state_std, reference.state_constant)
+    return AdaptiveScale(realism=realism, realism_tolerance=0.25, realism_max=ADAPTIVE_REALISM_MAX)
 
 
 def sampling_in(model: TrajectoryDiffusion, cfg) -> TrajectoryDiffusion:
@@ -258,13 +294,15 @@ def sampling_in(model: TrajectoryDiffusion, cfg) -> TrajectoryDiffusion:
     return model
 
 
-def final_realism(model, reference: RealismReference, simulator, windows: int = REPORT_WINDOWS) -> dict:
-    """The report's headline numbers on ``windows`` unguided windows and on the held-out real windows."""
+def final_realism(model, reference: RealismReference, simulator, windows: int = REPORT_WINDOWS,
+                  thresholds: RealismThresholds | None = None) -> dict:
+    """The report's headline numbers on ``windows`` unguided windows and on the held-out real windows,
+    and the ``thresholds`` (default: 2HalfCheetah's) the synthetic ones miss."""
     sample = model.sample(windows, generator=torch.Generator().manual_seed(0))
     synthetic = realism_report(sample, reference, simulator=simulator)
     real = realism_report(reference.held_out_windows, reference, simulator=simulator)
     return {"windows": windows, "synthetic": synthetic.headline(), "real": real.headline(),
-            "failures": synthetic.failures()}
+            "failures": synthetic.failures(thresholds)}
 
 
 def plot_fit(history: list[dict], path: Path) -> None:
