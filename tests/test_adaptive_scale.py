@@ -211,3 +211,28 @@ def test_a_realism_check_with_a_batch_score_is_judged_by_it(sliced_model):
     assert scaled["realism"] == check.returned and len(check.returned) == len(grid)
     for mean, batch in zip(plain["realism"], scaled["realism"]):  # RMS >= mean: 2 RMS > 1.99 mean
         assert batch > 1.99 * mean > 0
+
+
+def test_a_precise_unguided_measurement_calibrates_the_probe(sliced_model):
+    """``realism_unguided``: each lambda's reading is its probe's ratio to the unguided probe (the same
+    noise) times the precise unguided number, so lambda = 0 reads that number whatever the probe's seed."""
+    from torchrl_coda.replay.adaptive_scale import calibrated
+
+    assert calibrated([0.2, 0.3, 0.5], 0.25) == pytest.approx([0.25, 0.375, 0.625])
+    assert calibrated([0.0, 0.3], 0.25) == [0.0, 0.3] and calibrated([0.2, 0.3], None) == [0.2, 0.3]
+    model, _ = sliced_model
+    check = ObservationStateConsistency.from_model(model)
+    policy = deterministic([[0.9], [-0.9]])
+    grid = (0.0, 1.0, 10.0)
+    readings = []
+    for seed in (0, 1, 2):
+        plain = source(model, policy, seed=seed, grid=grid, collapse_fraction=None, realism=check).probe_scales()
+        fixed = source(model, policy, seed=seed, grid=grid, collapse_fraction=None, realism=check,
+                       realism_unguided=0.05).probe_scales()
+        assert plain["realism_probe"] is None and fixed["realism_probe"] == plain["realism"]
+        assert fixed["realism"] == pytest.approx(calibrated(plain["realism"], 0.05))
+        assert fixed["admissible"] == plain["admissible"]  # the relative bound is scale-free
+        readings.append(fixed["realism"][0])
+    assert readings == pytest.approx([0.05] * 3)
+    with pytest.raises(ValueError, match="realism_unguided"):
+        AdaptiveScale(realism_unguided=0.0)

@@ -145,6 +145,11 @@ class AdaptiveScale:
             realism report's number), else the mean of its ``[B]`` scores.
         realism_max: an absolute bound on the probe's mismatch on top of the relative one
             (``None``: none); e.g. 0.25 data std of one-step state error with physics realism.
+        realism_unguided: the unguided model's mismatch measured once on many windows (e.g. the fit
+            record's 1000-window state error), or ``None``. Then each lambda's reading is its probe's
+            ratio to the unguided probe (the same noise: a ratio estimator whose sampling error
+            largely cancels) times this number, so the unguided reading is the same every round
+            and ``realism_max`` is judged on a steady scale; the relative bound is unchanged.
     """
 
     grid: tuple[float, ...] = (0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)
@@ -153,6 +158,7 @@ class AdaptiveScale:
     collapse_fraction: float | None = 0.5
     realism: str | Realism | None = "auto"
     realism_max: float | None = None
+    realism_unguided: float | None = None
 
     def __post_init__(self):
         grid = tuple(float(v) for v in self.grid)
@@ -169,8 +175,18 @@ class AdaptiveScale:
             raise ValueError(f"AdaptiveScale.collapse_fraction must be in (0, 1] or None, got {self.collapse_fraction}")
         if self.realism_max is not None and not self.realism_max > 0:
             raise ValueError(f"AdaptiveScale.realism_max must be > 0 or None, got {self.realism_max}")
+        if self.realism_unguided is not None and not (math.isfinite(self.realism_unguided) and self.realism_unguided > 0):
+            raise ValueError(f"AdaptiveScale.realism_unguided must be finite and > 0 or None, got {self.realism_unguided}")
         if isinstance(self.realism, str) and self.realism != "auto":
             raise ValueError(f"AdaptiveScale.realism must be 'auto', None or a callable, got {self.realism!r}")
+
+
+def calibrated(mismatch: list[float], unguided: float | None) -> list[float]:
+    """Probe readings on the scale of a precise unguided measurement: ``m_i * unguided / m_0``
+    (unchanged without one, or when the unguided probe reads 0 or non-finite)."""
+    if unguided is None or not mismatch or not (math.isfinite(mismatch[0]) and mismatch[0] > 0):
+        return list(mismatch)
+    return [m * unguided / mismatch[0] for m in mismatch]
 
 
 def choose_scale(grid, log_likelihood, realism=None, tolerance: float = 0.25,

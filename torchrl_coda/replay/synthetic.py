@@ -49,6 +49,7 @@ from torchrl_coda.replay.adaptive_scale import (  # noqa: F401 - re-exported: th
     AdaptiveScale,
     ObservationStateConsistency,
     Realism,
+    calibrated,
     choose_scale,
     resolve_guidance_scale,
 )
@@ -296,6 +297,8 @@ class SyntheticSource:
                     and not lls[-1] >= ll0 + (1 - a.collapse_fraction) * (best - ll0)):
                 stopped = True
                 break
+        raw = mismatch
+        mismatch = calibrated(raw, a.realism_unguided)  # the fit's precise unguided reading, where given
         index, admissible = choose_scale(grid, lls, mismatch if realism is not None else None,
                                          a.realism_tolerance, a.realism_max)
         chosen = broadcast_float(grid[index]) if self.sharded else grid[index]  # rank 0's choice
@@ -304,6 +307,7 @@ class SyntheticSource:
             "grid": grid,
             "log_likelihood": lls,
             "realism": mismatch if realism is not None else None,
+            "realism_probe": raw if realism is not None and a.realism_unguided is not None else None,
             "admissible": admissible,
             "realism_check": kind,
             "stopped_at_collapse": stopped,

@@ -62,6 +62,7 @@ from torchrl_coda.train.mamujoco_diffusion import (  # noqa: F401 (diffusion_con
     diffusion_config,
     fit_or_load_diffusion,
     realism_judge,
+    unguided_state_error,
 )
 from torchrl_coda.train.mamujoco_env import check_data_against_env, evaluate_actor, load_windows, make_env
 from torchrl_coda.utils import resolve_device
@@ -121,7 +122,8 @@ class _Run:
             model, self.diffusion_info = fit_or_load_diffusion(cfg, self.data, progress=False)
             guided = cfg.method == "coda"
             self.judge = realism_judge(cfg, self.data)  # judges the pools and, with "auto", each probed λ
-            scale = adaptive_scale(model, self.judge) if cfg.guidance_scale == "auto" else float(cfg.guidance_scale)
+            scale = (adaptive_scale(model, self.judge, unguided_state_error(self.diffusion_info))
+                     if cfg.guidance_scale == "auto" else float(cfg.guidance_scale))
             self.transform = CODATransform(
                 model, self.actor if guided else None, ratio=cfg.ratio,
                 refresh_every=cfg.refresh_every, num_trajectories=cfg.pool_size,

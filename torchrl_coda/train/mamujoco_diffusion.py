@@ -266,7 +266,7 @@ def _judge(cfg, fit, held_out):
     return reference, _simulator(cfg)
 
 
-def adaptive_scale(model: TrajectoryDiffusion, judge) -> AdaptiveScale:
+def adaptive_scale(model: TrajectoryDiffusion, judge, unguided: float | None = None) -> AdaptiveScale:
     """``guidance_scale="auto"`` for a MaMuJoCo run: the adaptive lambda, judged by the simulator where there is one.
 
     A lambda is admissible when its probe's one-step state error (:class:`PhysicsRealism`, in the
@@ -278,12 +278,16 @@ def adaptive_scale(model: TrajectoryDiffusion, judge) -> AdaptiveScale:
     Args:
         model: the run's diffusion model (its layout reads the probes' channels).
         judge: ``(reference, simulator)`` of :func:`realism_judge`, or ``None``.
+        unguided: the model's unguided state error on many windows (the fit record's
+            ``realism.synthetic.state_error``, 1000 windows), or ``None``: each probe's reading is
+            then its ratio to the unguided probe times this (``AdaptiveScale.realism_unguided``).
     """
     if judge is None or judge[1] is None:
         return AdaptiveScale()
     reference, simulator = judge
     realism = PhysicsRealism(simulator, model.layout, reference.state_std, reference.state_constant)
-    return AdaptiveScale(realism=realism, realism_tolerance=0.25, realism_max=ADAPTIVE_REALISM_MAX)
+    return AdaptiveScale(realism=realism, realism_tolerance=0.25, realism_max=ADAPTIVE_REALISM_MAX,
+                         realism_unguided=unguided)
 
 
 def sampling_in(model: TrajectoryDiffusion, cfg) -> TrajectoryDiffusion:
@@ -334,5 +338,12 @@ def plot_fit(history: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
-__all__ = ["FitMonitor", "adaptive_scale", "realism_judge", "check_fit_spec", "diffusion_config", "final_realism", "fit_data", "fit_or_load_diffusion",
+def unguided_state_error(info: dict | None) -> float | None:
+    """The fit record's unguided state error (1000 windows), or ``None`` where it has none."""
+    synthetic = ((info or {}).get("realism") or {}).get("synthetic") or {}
+    value = synthetic.get("state_error")
+    return float(value) if value is not None and math.isfinite(value) and value > 0 else None
+
+
+__all__ = ["FitMonitor", "adaptive_scale", "unguided_state_error", "diverged", "realism_judge", "check_fit_spec", "diffusion_config", "final_realism", "fit_data", "fit_or_load_diffusion",
            "fit_spec", "plot_fit", "sampling_in"]
