@@ -10,6 +10,16 @@ diffusion model of each dataset is fitted once, first, and reused by every seed 
 runs are skipped and interrupted ones resumed, so re-running the same command continues a sweep.
 Any other ``--flag value`` is passed to every run (a field of ``MaMuJoCoTrainConfig``, e.g.
 ``--updates 10000 --eval-every 5000 --device cuda``).
+
+    python examples/mamujoco_sweep.py ... --launcher ray                       # a local Ray, --jobs CPUs
+    python examples/mamujoco_sweep.py ... --launcher ray --address HEAD:6379   # an existing Ray cluster
+
+``--launcher ray`` (``pip install 'torchrl_coda[ray]'``) makes each diffusion fit, then each run, a
+one-CPU Ray task that runs the same command line as a subprocess, so results do not depend on the
+launcher and finished / interrupted runs are skipped / resumed alike. Run folders are written on a
+shared filesystem, nothing is gathered back: on a cluster, --out-dir and --vault must be on a
+filesystem every node mounts at the same path, with this checkout and Python at the same paths on
+every node (see docs/scale-out.md).
 """
 
 from __future__ import annotations
@@ -20,7 +30,8 @@ import sys
 
 from torchrl_coda.cli import ArgumentParser, check_vault, name_the_flag, show_default, user_errors
 from torchrl_coda.train.mamujoco import LEARNERS, METHODS, MaMuJoCoTrainConfig
-from torchrl_coda.train.sweep import grid_commands, grid_configs, run_grid
+from torchrl_coda.train.sweep import LAUNCHERS, check_launcher, grid_commands, grid_configs, run_grid
+from torchrl_coda.train.sweep_ray import import_ray
 
 
 EPILOG = """\
@@ -45,7 +56,15 @@ def parse(argv=None):
                    help="one CODA arm per λ ('auto' or a number), each in its own run folder "
                         "(default: the run config's guidance_scale, 0.6)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
-                   help="runs side by side, one thread each (default: the number of cores, %(default)s)")
+                   help="runs side by side, one thread each; with --launcher ray the CPUs of the local Ray "
+                        "instance, unused with --address (default: the number of cores, %(default)s)")
+    p.add_argument("--launcher", default="local", choices=LAUNCHERS,
+                   help="local: subprocesses of this process; ray: one single-CPU Ray task per fit and per run, "
+                        "each running the same command, run folders written where --out-dir says: a shared "
+                        "filesystem on a cluster (default: local)")
+    p.add_argument("--address", default=None,
+                   help="with --launcher ray: an existing Ray cluster, e.g. HEAD:6379, ray://HEAD:10001 or auto "
+                        "(default: none, a local Ray instance of --jobs CPUs)")
     p.add_argument("--print-only", action="store_true", help="print the commands and exit")
     args, rest = p.parse_known_args(argv)
     fields = {f.replace("_", "-"): f for f in MaMuJoCoTrainConfig.__dataclass_fields__}
@@ -62,6 +81,12 @@ def parse(argv=None):
             p.error(f"{flag} expects a {kind.__name__}, got {rest[i + 1]!r}")
         i += 2
     try:
+        check_launcher(args.launcher, args.address)
+        if args.launcher == "ray" and not args.print_only:
+            import_ray()  # before any run starts
+    except (ValueError, ImportError) as err:
+        p.error(str(err))
+    try:
         configs = grid_configs(args.datasets, args.methods, args.seeds, args.learners, args.guidance_scales,
                                **overrides)
         if not args.print_only:  # (printed commands may run where the vault is)
@@ -77,7 +102,7 @@ def main(argv=None) -> dict:
     if args.print_only:
         print("\n".join(grid_commands(configs)))
         return {"printed": len(configs)}
-    result = run_grid(configs, jobs=args.jobs)
+    result = run_grid(configs, jobs=args.jobs, launcher=args.launcher, address=args.address)
     print(f"{result['ran']} run(s), {result['skipped']} already finished, {len(result['failed'])} failed")
     if result["failed"]:
         sys.exit(1)
@@ -85,5 +110,5 @@ def main(argv=None) -> dict:
 
 
 if __name__ == "__main__":
-    with user_errors():
+    with user_errors(extra=(ConnectionError,)):  # an unreachable --address: one line
         main()

@@ -4,7 +4,8 @@ Each run is one ``examples/mamujoco_train.py`` command with one torch thread; :f
 them ``jobs`` at a time as subprocesses, fits each dataset's diffusion model first (one
 ``examples/mamujoco_fit_diffusion.py`` command per dataset, side by side), skips finished runs and
 resumes interrupted ones (the train script does both from its run folder). :func:`grid_commands`
-gives the same commands for a cluster.
+gives the same commands for a cluster; ``run_grid(..., launcher="ray")`` runs them as Ray tasks
+(:mod:`torchrl_coda.train.sweep_ray`, the ``ray`` extra), locally or on an existing cluster.
 """
 
 from __future__ import annotations
@@ -22,8 +23,13 @@ from pathlib import Path
 
 from torchrl_coda.train.mamujoco_config import MaMuJoCoTrainConfig, run_dir
 
-__all__ = ["grid_configs", "run_status", "train_command", "fit_command", "grid_commands", "run_grid"]
+__all__ = ["LAUNCHERS", "grid_configs", "run_status", "train_command", "fit_command", "grid_commands",
+           "fit_log", "run_log", "command_env", "run_logged", "check_launcher", "run_grid"]
 
+#: where :func:`run_grid` runs the commands: ``local`` subprocesses, or ``ray`` tasks (the ``ray`` extra)
+LAUNCHERS = ("local", "ray")
+#: seconds an interrupted :func:`run_logged` gives its command to checkpoint and exit before killing it
+STOP_GRACE_S = 60.0
 REPO = Path(__file__).resolve().parents[2]
 TRAIN_SCRIPT = REPO / "examples" / "mamujoco_train.py"
 FIT_SCRIPT = REPO / "examples" / "mamujoco_fit_diffusion.py"
@@ -119,9 +125,60 @@ def grid_commands(configs: Sequence[MaMuJoCoTrainConfig]) -> list[str]:
     return lines
 
 
+def fit_log(cfg: MaMuJoCoTrainConfig) -> Path:
+    """The log file of ``cfg``'s diffusion fit (next to the model)."""
+    return cfg.model_path().with_suffix(".log")
+
+
+def run_log(cfg: MaMuJoCoTrainConfig) -> Path:
+    """The log file of ``cfg``'s run (in its run folder)."""
+    return run_dir(cfg) / "stdout.log"
+
+
+def command_env() -> dict[str, str]:
+    """This process's environment with one thread per run (``OMP_NUM_THREADS=1``, ``MKL_NUM_THREADS=1``)."""
+    return {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def run_logged(command: Sequence[str], log: str | os.PathLike, grace: float = STOP_GRACE_S) -> int:
+    """Run one command to its end with :func:`command_env`, its output appended to ``log``.
+
+    Interrupted (e.g. a cancelled Ray task's ``KeyboardInterrupt``), it stops the command with SIGTERM,
+    on which the train script checkpoints and exits, waits ``grace`` seconds, then kills it.
+
+    Returns:
+        Its exit status, or 127 when it cannot start (e.g. no such interpreter), the reason in ``log``.
+    """
+    log = Path(log)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "a") as fh:
+        try:
+            proc = subprocess.Popen(list(command), stdout=fh, stderr=subprocess.STDOUT, env=command_env())
+        except OSError as err:
+            fh.write(f"cannot start {shlex.join(command)}: {err}\n")
+            return 127
+        try:
+            while proc.poll() is None:  # (polled: an interruption lands between two polls, not after the run)
+                time.sleep(0.5)
+            return proc.returncode
+        except BaseException:
+            _stop(proc, grace)
+            raise
+
+
+def _stop(proc: subprocess.Popen, grace: float) -> None:
+    """SIGTERM (the train script checkpoints and exits), then SIGKILL after ``grace`` seconds."""
+    proc.terminate()
+    try:
+        proc.wait(timeout=grace)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+
+
 def _run_pool(commands: list[tuple[list[str], Path]], jobs: int, on_exit) -> None:
     """Run ``(command, log file)`` pairs ``jobs`` at a time; ``on_exit(command, returncode)`` for each."""
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env = command_env()
     pending, running = list(commands), []
     while pending or running:
         while pending and len(running) < jobs:
@@ -138,12 +195,43 @@ def _run_pool(commands: list[tuple[list[str], Path]], jobs: int, on_exit) -> Non
                 on_exit(cmd, proc.returncode)
 
 
-def run_grid(configs: Sequence[MaMuJoCoTrainConfig], jobs: int = 2, echo=print) -> dict:
+def check_launcher(launcher: str, address: str | None = None) -> None:
+    """Checks the launcher (one of :data:`LAUNCHERS`) and that ``address`` is only given to ``ray``.
+
+    Raises:
+        ValueError: naming the value and the remedy.
+    """
+    if launcher not in LAUNCHERS:
+        raise ValueError(f"unknown launcher {launcher!r}: use one of {', '.join(LAUNCHERS)}")
+    if address is not None and launcher != "ray":
+        raise ValueError(f"address {address!r} is a Ray cluster's, but the launcher is {launcher!r}: "
+                         "add --launcher ray, or drop --address")
+
+
+def run_grid(configs: Sequence[MaMuJoCoTrainConfig], jobs: int = 2, echo=print, launcher: str = "local",
+             address: str | None = None) -> dict:
     """Fit the needed diffusion models, then run every unfinished config, ``jobs`` at a time.
+
+    Args:
+        configs: the runs (:func:`grid_configs`).
+        jobs: runs side by side (``local``), or the CPUs of the local Ray instance (``ray`` without
+            ``address``; one per run). Ignored on an existing cluster: its CPUs decide.
+        echo: called with each line of progress (the commands, the fits' exit statuses).
+        launcher: ``"local"`` (subprocesses of this process) or ``"ray"`` (one Ray task per fit and
+            per run, each running the same command: :func:`~torchrl_coda.train.sweep_ray.run_grid_ray`).
+        address: an existing Ray cluster (``ray.init(address=...)``); ``None``: a local Ray instance.
 
     Returns:
         ``{"skipped": n, "ran": n, "failed": [commands]}``.
+
+    Raises:
+        ValueError: an unknown ``launcher``, or an ``address`` without the ``ray`` launcher.
     """
+    check_launcher(launcher, address)
+    if launcher == "ray":
+        from torchrl_coda.train.sweep_ray import run_grid_ray
+
+        return run_grid_ray(configs, num_cpus=jobs, address=address, echo=echo)
     from tqdm.auto import tqdm
 
     for line in grid_commands(configs):
@@ -158,7 +246,7 @@ def run_grid(configs: Sequence[MaMuJoCoTrainConfig], jobs: int = 2, echo=print) 
             if rc != 0:
                 failed.append(shlex.join(cmd))
 
-        _run_pool([(fit_command(c), c.model_path().with_suffix(".log")) for c in fits], jobs, fitted)
+        _run_pool([(fit_command(c), fit_log(c)) for c in fits], jobs, fitted)
     todo = [c for c in configs if run_status(c) != "finished"]
     bar = tqdm(total=len(todo), desc="runs")
 
@@ -168,6 +256,6 @@ def run_grid(configs: Sequence[MaMuJoCoTrainConfig], jobs: int = 2, echo=print) 
             failed.append(shlex.join(cmd))
             bar.write(f"[failed rc={rc}] {shlex.join(cmd)}")
 
-    _run_pool([(train_command(c), run_dir(c) / "stdout.log") for c in todo], jobs, done)
+    _run_pool([(train_command(c), run_log(c)) for c in todo], jobs, done)
     bar.close()
     return {"skipped": len(configs) - len(todo), "ran": len(todo), "failed": failed}
