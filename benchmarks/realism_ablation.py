@@ -186,8 +186,35 @@ def main(argv=None) -> None:
         out.write_text(json.dumps(results, indent=1))
         print(name, json.dumps({k: round(v, 4) for k, v in mean.items()}), f"fit {fit_seconds:.0f} s", flush=True)
     if results["variants"] and not args.fit_only:
+        results["width_scaling"] = width_scaling(results)
+        out.write_text(json.dumps(results, indent=1))
         plot_ablation(results, Path(args.plot))
         write_table(results, Path(args.docs))
+
+
+#: one recipe (obs_derived_w64_standard: 4000 x 256, constant lr) at increasing widths: the compute curve
+WIDTH_LINEAGE = ("obs_derived_w64_standard", "std_w96", "std_w128")
+
+
+def width_scaling(results: dict, targets=(0.15, 0.10)) -> dict | None:
+    """A power law ``error = c * seconds^b`` through the width lineage's (fit seconds, state error), and
+    the fit seconds it extrapolates to for each target error (``None`` with fewer than two rows).
+
+    An extrapolation from the rows measured, on the machine that measured them: a direction, not a promise.
+    """
+    import math
+
+    rows = [(n, results["variants"][n]) for n in WIDTH_LINEAGE if n in results["variants"]]
+    if len(rows) < 2:
+        return None
+    xs = [math.log(v["fit_seconds"]) for _, v in rows]
+    ys = [math.log(v["headline_mean"]["state_error"]) for _, v in rows]
+    mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
+    b = sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sum((x - mx) ** 2 for x in xs)
+    a = my - b * mx
+    return {"rows": [n for n, _ in rows], "exponent": b, "log_coefficient": a,
+            "points": [[v["fit_seconds"], v["headline_mean"]["state_error"], v["config"]["unet"]["dim"]] for _, v in rows],
+            "seconds_for": {f"{t:g}": math.exp((math.log(t) - a) / b) if b < 0 else None for t in targets}}
 
 
 def naive_predictors(reference) -> dict:
@@ -258,7 +285,17 @@ def plot_ablation(results: dict, path: Path) -> None:
                 continue
             ax.plot(v["fit_seconds"], value, "o")
             ax.annotate(name, (v["fit_seconds"], value), fontsize=7, xytext=(3, 3), textcoords="offset points")
-        ax.axhline(limit, color="grey", ls=":", lw=1, label=f"threshold {limit}")
+        scaling = results.get("width_scaling")
+        if key == "state_error" and scaling:  # the width lineage's power law, extrapolated to the new bar
+            import math
+
+            lo = min(p[0] for p in scaling["points"])
+            hi = max([lo * 2] + [s for s in scaling["seconds_for"].values() if s])
+            xs = [lo * (hi / lo) ** (i / 50) for i in range(51)]
+            ax.plot(xs, [math.exp(scaling["log_coefficient"]) * x ** scaling["exponent"] for x in xs], "k--", lw=1,
+                    label=f"width lineage: error ∝ seconds^{scaling['exponent']:.2f}")
+            ax.axhline(0.10, color="red", ls=":", lw=1, label="new bar 0.10")
+        ax.axhline(limit, color="grey", ls=":", lw=1, label=f"old bar {limit}" if key == "state_error" else f"threshold {limit}")
         ax.set(xlabel="fit seconds (1 thread)", ylabel=label, yscale="log", title=label)
         ax.legend(fontsize=8)
     fig.tight_layout()
