@@ -19,7 +19,6 @@ fits on random-rollout data of the real 2HalfCheetah env.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from pathlib import Path
@@ -28,6 +27,7 @@ import torch
 import torch.distributed as dist
 
 from torchrl_coda import DiffusionConfig, PolicyGuidance, TrajectoryDiffusion
+from torchrl_coda.checkpoint import atomic_write_json
 from torchrl_coda.cli import ArgumentParser, check_vault, user_errors
 from torchrl_coda.diffusion.distributed import DistributedConfig, sample_distributed
 from torchrl_coda.modules import GRUActor, GRUActorConfig
@@ -109,7 +109,7 @@ def main(argv=None) -> dict:
                "fit_seconds": fit_s, "losses": losses, "generated": list(windows.batch_size),
                "generation_seconds": gen_s, "windows_per_s": a.num_windows / gen_s}
         if rank == 0:
-            Path(f"{a.out}.json").write_text(json.dumps(out, indent=1))
+            atomic_write_json(f"{a.out}.json", out)
             print(f"world {world}: fit {a.steps} steps in {fit_s:.1f} s (last loss {losses[-1]:.4f}); "
                   f"{a.num_windows} windows {list(windows.batch_size)} in {gen_s:.1f} s = {a.num_windows / gen_s:.0f}/s")
         return out

@@ -19,7 +19,6 @@ recurrent state is not what makes them fail.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -27,6 +26,7 @@ import torch
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import set_recurrent_mode
 
+from torchrl_coda.checkpoint import atomic_write_json, load_checkpoint
 from torchrl_coda.cli import ArgumentParser, user_errors
 from torchrl_coda.train.diagnostics import ContextLimitedPolicy, rollout_returns
 from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig, _Run, make_env
@@ -57,7 +57,7 @@ def main(argv=None) -> dict:
     ckpt = run_path / "checkpoint.pt"
     if not ckpt.exists():
         p.error(f"no checkpoint at {ckpt}")
-    state = torch.load(ckpt, map_location="cpu", weights_only=False)
+    state = load_checkpoint(ckpt, map_location="cpu")  # the final weights: a damaged file is an error, no fallback
     cfg = MaMuJoCoTrainConfig(**{**state["config"], "device": "cpu"})
     run = _Run(cfg)
     run.load_state_dict(state)
@@ -81,7 +81,7 @@ def main(argv=None) -> dict:
                               "seconds": time.perf_counter() - t0}
         print(f"{name:>11}: mean {out['modes'][name]['mean']:8.1f}  returns {[round(r) for r in returns]}", flush=True)
     path = Path(args.out) if args.out else run_path / "eval_context.json"
-    path.write_text(json.dumps(out, indent=1))
+    atomic_write_json(path, out)
     return out
 
 

@@ -24,6 +24,7 @@ import torch
 from tqdm.auto import tqdm
 
 from torchrl_coda import PolicyGuidance, TrajectoryDiffusion
+from torchrl_coda.checkpoint import atomic_write_json
 from torchrl_coda.cli import check_vault, config_from_args, user_errors
 from torchrl_coda.envs.mamujoco_physics import MuJoCoSimulator, mamujoco_observation_index
 from torchrl_coda.modules.behaviour_actors import load_behaviour_actors
@@ -113,7 +114,7 @@ def main(argv=None) -> dict:
     result["seconds"] = time.perf_counter() - t0
     out = Path(cfg.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "realism.json").write_text(json.dumps(result, indent=1))
+    atomic_write_json(out / "realism.json", result)
     (out / "table.md").write_text(markdown_tables(result))
     plot_report(result, out / "realism.png")
     print(json.dumps({"real": real.headline(), "synthetic_mean": mean, "failures": result["failures"]}))

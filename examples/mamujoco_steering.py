@@ -27,7 +27,6 @@ Replay) when it exists, otherwise random-action rollouts of ``make_mamujoco_env`
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import time
@@ -39,6 +38,7 @@ from tensordict.nn import TensorDictModule
 from tqdm.auto import tqdm
 
 from torchrl_coda import DiffusionConfig, PolicyGuidance, TrajectoryDiffusion
+from torchrl_coda.checkpoint import atomic_write_json
 from torchrl_coda.cli import check_vault, config_from_args, user_errors
 from torchrl_coda.data import load_vault
 from torchrl_coda.diffusion.guidance import policy_log_prob
@@ -214,8 +214,7 @@ def main(cfg: Config) -> dict:
               "scales": list(cfg.scales), "log_likelihood": results, "adaptive": adaptive}
     if before is not None:
         report["log_likelihood_through_normaliser"] = before
-    with open(os.path.join(cfg.out, "steering.json"), "w") as f:
-        json.dump(report, f, indent=1)
+    atomic_write_json(os.path.join(cfg.out, "steering.json"), report)
     report["plot"] = plot(report, cfg.out)
     for name, r in results.items():
         print(name, " ".join(f"lambda={lam:g}: {m:.1f}" for lam, m in zip(cfg.scales, r["mean"])))

@@ -17,12 +17,12 @@ three tables and the figures as one Markdown page (never edited by hand).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shlex
 import sys
 from pathlib import Path
 
+from torchrl_coda.checkpoint import atomic_write_json
 from torchrl_coda.cli import ArgumentParser, user_errors
 from torchrl_coda.train.summary import arm_of, collect_runs, summarise
 from torchrl_coda.train.summary_plots import plot_bars, plot_critic, plot_curves
@@ -64,7 +64,7 @@ def main(argv=None) -> dict:
     plot_critic(summary, out / "critic.png")
     keys = ("dataset", "arm", "learner", "method", "seed", "final_return", "final_returns", "path", "code")
     runs_brief = [{**{k: r.get(k) for k in keys}, "arm": arm_of(r)} for r in runs]
-    (out / "summary.json").write_text(json.dumps({"groups": summary, "runs": runs_brief}, indent=1))
+    atomic_write_json(out / "summary.json", {"groups": summary, "runs": runs_brief})
     if args.page:
         page = Path(args.page)
         page.parent.mkdir(parents=True, exist_ok=True)

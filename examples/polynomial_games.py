@@ -35,7 +35,6 @@ cfg, data=...)`` takes your own dataset); this script adds the plots, the table 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import time
@@ -43,6 +42,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 import torch
 
+from torchrl_coda.checkpoint import atomic_write_json
 from torchrl_coda.cli import config_from_args, user_errors
 from torchrl_coda.envs import make_game
 from torchrl_coda.train.summary import mean_se
@@ -170,13 +170,11 @@ def main(cfg: PolynomialExperimentConfig) -> dict:
     results = {r["game"]: r for r in outs}
     wall = time.perf_counter() - t0
     report = {"config": dataclasses.asdict(cfg), "wall_seconds": wall, "games": results}
-    with open(os.path.join(cfg.out, "results.json"), "w") as f:
-        json.dump(report, f, indent=1)
+    atomic_write_json(os.path.join(cfg.out, "results.json"), report)
     report["plots"] = plot(results, cfg.out)
     with open(os.path.join(cfg.out, "table.md"), "w") as f:
         f.write(table(results) + "\n")
-    with open(os.path.join(cfg.out, "summary.json"), "w") as f:
-        json.dump(compact(report), f, indent=1)
+    atomic_write_json(os.path.join(cfg.out, "summary.json"), compact(report))
     print(summary(results))
     print(table(results))
     print(f"wall time {wall:.1f} s; results in {os.path.join(cfg.out, 'results.json')}")

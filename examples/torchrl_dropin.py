@@ -18,7 +18,6 @@ Data: the shared 2HalfCheetah vault (``../shared/datasets/mamujoco/2halfcheetah.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import time
@@ -32,6 +31,7 @@ from torchrl.envs.utils import step_mdp
 from torchrl.objectives import SoftUpdate
 from tqdm.auto import tqdm
 
+from torchrl_coda.checkpoint import atomic_write_json
 from torchrl_coda.cli import ArgumentParser, check_vault, field_descriptions, show_default, user_errors
 
 # --- CODA ---
@@ -229,8 +229,7 @@ def main(cfg: Config, out: str | None) -> dict:
         print(f"evaluation return over {len(returns)} episodes: {result['eval_return_mean']:.1f}")
     if out is not None:
         os.makedirs(os.path.dirname(os.path.abspath(out)), exist_ok=True)
-        with open(out, "w") as f:
-            json.dump(result, f, indent=1)
+        atomic_write_json(out, result)
         print(f"wrote {out}")
     return result
 

@@ -1,7 +1,32 @@
-"""Small synthetic transition datasets for the tests."""
+"""Small synthetic transition datasets for the tests, and the scale of their subprocess timeouts."""
+
+import os
 
 import torch
 from tensordict import TensorDict
+
+TIMEOUT_SCALE_VAR = "TORCHRL_CODA_TEST_TIMEOUT_SCALE"
+DEFAULT_TIMEOUT_SCALE = 3.0
+
+
+def timeout(seconds: float) -> float:
+    """``seconds`` times ``$TORCHRL_CODA_TEST_TIMEOUT_SCALE`` (default 3): the limit of a subprocess
+    or a wait in a test. The limits guard against hangs, not speed, so a loaded machine may raise them.
+
+    Raises:
+        ValueError: the variable is not a positive number (the message names it).
+    """
+    raw = os.environ.get(TIMEOUT_SCALE_VAR, "").strip()
+    if not raw:
+        return seconds * DEFAULT_TIMEOUT_SCALE
+    try:
+        scale = float(raw)
+    except ValueError:
+        scale = float("nan")
+    if not scale > 0 or scale == float("inf"):
+        raise ValueError(f"{TIMEOUT_SCALE_VAR} must be a positive number (a factor on the tests' subprocess "
+                         f"timeouts, default {DEFAULT_TIMEOUT_SCALE:g}), got {raw!r}")
+    return seconds * scale
 
 
 def stateless_pairs(actions: torch.Tensor) -> TensorDict:
@@ -86,3 +111,32 @@ def tanh_normal_actor(n=2, o=12, a=3):
     return ProbabilisticActor(policy, in_keys=[("agent", "loc"), ("agent", "scale")], out_keys=[("agent", "action")],
                               distribution_class=TanhNormal, distribution_kwargs={"low": -1.0, "high": 1.0},
                               return_log_prob=False)
+
+
+def tiny_mamujoco_vault(root) -> str:
+    """``<root>/2halfcheetah.vlt``, uid ``"Tiny"``: 3 random-action episodes of 30 steps of the real
+    2HalfCheetah env (needs gymnasium-robotics and tensorstore)."""
+    from pathlib import Path
+
+    from torchrl_coda.data.vault import transitions_to_leaves, write_vault
+    from torchrl_coda.envs import make_mamujoco_env
+
+    path = Path(root) / "2halfcheetah.vlt"
+    env = make_mamujoco_env(seed=0, max_steps=30)
+    torch.manual_seed(0)
+    roll = env.rollout(90, break_when_any_done=False)
+    write_vault(path, "Tiny", transitions_to_leaves(roll))
+    return str(path)
+
+
+def tiny_train_config(vault: str, tmp_path, /, **kw):
+    """A :class:`MaMuJoCoTrainConfig` of seconds on :func:`tiny_mamujoco_vault`: 6 updates of batch 4,
+    windows of 5, a checkpoint every 3 updates, a 5-step diffusion fit of width 8; ``kw`` overrides."""
+    from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig
+
+    base = dict(vault=vault, dataset="Tiny", updates=6, batch_size=4, seq_len=5, eval_every=6,
+                eval_episodes=1, env_max_steps=20, log_every=2, checkpoint_every=3, out_dir=str(tmp_path / "runs"),
+                diffusion_fit_steps=5, sampler_steps=3, pool_size=8, refresh_every=3, guidance_scale="auto",
+                diffusion_width=8, diffusion_held_out_episodes=1, diffusion_realism_every=2, diffusion_realism_windows=4)
+    base.update(kw)
+    return MaMuJoCoTrainConfig(**base)

@@ -13,6 +13,7 @@ import torch
 pytest.importorskip("gymnasium_robotics")
 pytest.importorskip("tensorstore")
 
+from helpers import tiny_mamujoco_vault, tiny_train_config  # noqa: E402
 from torchrl_coda.data.vault import transitions_to_leaves, write_vault  # noqa: E402
 from torchrl_coda import TrajectoryDiffusion  # noqa: E402
 from torchrl_coda.envs import make_mamujoco_env  # noqa: E402
@@ -24,21 +25,10 @@ from torchrl_coda.train.sweep import grid_commands, grid_configs, run_status  # 
 
 @pytest.fixture(scope="module")
 def tiny_vault(tmp_path_factory):
-    root = tmp_path_factory.mktemp("vault") / "2halfcheetah.vlt"
-    env = make_mamujoco_env(seed=0, max_steps=30)
-    torch.manual_seed(0)
-    roll = env.rollout(90, break_when_any_done=False)
-    write_vault(root, "Tiny", transitions_to_leaves(roll))
-    return str(root)
+    return tiny_mamujoco_vault(tmp_path_factory.mktemp("vault"))
 
 
-def tiny(tiny_vault, tmp_path, **kw):
-    base = dict(vault=tiny_vault, dataset="Tiny", updates=6, batch_size=4, seq_len=5, eval_every=6,
-                eval_episodes=1, env_max_steps=20, log_every=2, checkpoint_every=3, out_dir=str(tmp_path / "runs"),
-                diffusion_fit_steps=5, sampler_steps=3, pool_size=8, refresh_every=3, guidance_scale="auto",
-                diffusion_width=8, diffusion_held_out_episodes=1, diffusion_realism_every=2, diffusion_realism_windows=4)
-    base.update(kw)
-    return MaMuJoCoTrainConfig(**base)
+tiny = tiny_train_config
 
 
 @pytest.mark.parametrize("method,learner", [("none", "maddpg_bc"), ("diffusion", "maddpg_bc"),

@@ -34,6 +34,7 @@ from torchrl.data.replay_buffers.samplers import Sampler
 from torchrl.data.replay_buffers.storages import TensorStorage
 from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter, Writer
 
+from torchrl_coda.checkpoint import atomic_write_json
 from torchrl_coda.data.vault import EPISODE, load_vault
 from torchrl_coda.data.vault_format import METADATA_FILE, VaultFields, vault_uid_dir
 
@@ -205,7 +206,7 @@ class VaultDataset(BaseDatasetExperienceReplay):
         td.memmap_(tmp)
         marker = {"signature": self._source_signature(), "transitions": td.shape[0],
                   "episodes": int(td.get(EPISODE).max()) + 1 if td.shape[0] else 0}
-        (tmp / MARKER).write_text(json.dumps(marker))
+        atomic_write_json(tmp / MARKER, marker, indent=None)
         old = None
         with _install_lock(self.data_path):
             now = _folder_identity(self.data_path)

@@ -75,7 +75,7 @@ import torch.distributed as dist
 from tensordict import TensorDict
 from tqdm.auto import tqdm
 
-from torchrl_coda.checkpoint import atomic_save, install_deferring_handlers, load_checkpoint
+from torchrl_coda.checkpoint import install_deferring_handlers, load_latest_or_previous, save_with_previous
 from torchrl_coda.diffusion.fitting import apply_gradients, draw_batch, fit_arguments, require_model_checkpoint
 from torchrl_coda.diffusion.loss import edm_loss
 from torchrl_coda.diffusion.precision import network_autocast
@@ -211,9 +211,9 @@ def _save(model, path, gens, num_shards: int, group) -> None:
     states = _gather_states(gens, model.device, group)
     if world(group)[0] == 0:
         seed = model._distributed_streams[0]
-        atomic_save({**model.state(), "shards": {"seed": seed, "num_shards": num_shards,
-                                                 "generator_device": str(gens[0].device),
-                                                 "generators": states}}, path)
+        save_with_previous({**model.state(), "shards": {"seed": seed, "num_shards": num_shards,
+                                                        "generator_device": str(gens[0].device),
+                                                        "generators": states}}, path)
 
 
 def fit_distributed(
@@ -249,11 +249,13 @@ def fit_distributed(
         progress: a tqdm bar on rank 0.
         checkpoint_path: rank 0 writes the model and all shard streams there every
             ``checkpoint_every`` steps, at the end and on SIGINT/SIGTERM (deferred to the end of
-            the step on every rank, as for the single-process fit).
+            the step on every rank, as for the single-process fit), keeping the one before as
+            ``<name>.prev.pt``.
         checkpoint_every: steps between checkpoints.
         callback: ``callback(step, loss)`` on every rank after every step (``loss``: the global
             batch's loss, the same on every rank). It must not raise on one rank only.
-        resume_from: a checkpoint written by a distributed fit with the same ``num_shards``.
+        resume_from: a checkpoint written by a distributed fit with the same ``num_shards``
+            (its ``<name>.prev.pt``, with a warning, if it cannot be read).
         group: the process group (default: the whole world).
 
     Returns:
@@ -273,7 +275,7 @@ def fit_distributed(
                          "(each shard draws batch_size / num_shards windows)")
     gens = _streams(model, config, num_shards, mine)
     if resume_from is not None:
-        state = load_checkpoint(resume_from, map_location=model.device)
+        state, resume_from, _ = load_latest_or_previous(resume_from, map_location=model.device, unit="fit steps")
         require_model_checkpoint(state, resume_from)
         shards = state.get("shards")
         if shards is None or int(shards["num_shards"]) != num_shards:
@@ -333,6 +335,7 @@ def fit_distributed(
     model.denoiser.train()
     bar = tqdm(range(steps), desc="diffusion fit (distributed)", disable=not progress or rank != 0, leave=False)
     stop = False
+    saved_at = None
     try:
         for _ in bar:
             model.optimizer.zero_grad(set_to_none=True)
@@ -364,7 +367,8 @@ def fit_distributed(
                 bar.set_postfix(loss=f"{value:.4f}")
             if checkpoint_path is not None and model.step % checkpoint_every == 0:
                 _save(model, checkpoint_path, gens, num_shards, group)
-        if checkpoint_path is not None:
+                saved_at = model.step
+        if checkpoint_path is not None and saved_at != model.step:  # once per step: keep the previous
             _save(model, checkpoint_path, gens, num_shards, group)
     finally:
         for sig, handler in previous.items():

@@ -1,6 +1,10 @@
 """The fit loop of one process: random windows, the EDM loss, Adam steps, the learning-rate schedule,
 checkpoints on a period and on SIGINT/SIGTERM, and resuming from a checkpoint bit for bit.
 
+The fit's checkpoints keep the one before beside the latest (``<name>.prev.pt``,
+:func:`~torchrl_coda.checkpoint.save_with_previous`); ``resume_from=<name>.pt`` falls back to it,
+with a warning, when the latest cannot be read (:func:`~torchrl_coda.checkpoint.load_latest_or_previous`).
+
 :meth:`TrajectoryDiffusion.fit <torchrl_coda.diffusion.model.TrajectoryDiffusion.fit>` calls
 :func:`fit_local`; the data-parallel fit (:func:`~torchrl_coda.diffusion.distributed.fit_distributed`)
 shares its checks (:func:`fit_arguments`), its batches (:func:`draw_batch`) and its learning rate. The
@@ -18,7 +22,7 @@ import torch
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
-from torchrl_coda.checkpoint import install_deferring_handlers, load_checkpoint
+from torchrl_coda.checkpoint import install_deferring_handlers, load_latest_or_previous, save_with_previous
 from torchrl_coda.data.trajectories import gather_windows
 from torchrl_coda.diffusion.loss import edm_loss
 from torchrl_coda.diffusion.precision import network_autocast
@@ -52,7 +56,7 @@ def fit_local(
     saved, then the signal re-delivered) and the bit-exact resume.
     """
     if resume_from is not None:
-        state = load_checkpoint(resume_from, map_location=model.device)
+        state, resume_from, _ = load_latest_or_previous(resume_from, map_location=model.device, unit="fit steps")
         require_model_checkpoint(state, resume_from)
         model.load_state(state)
         generator = restore_generator(state, generator)
@@ -68,6 +72,14 @@ def fit_local(
     previous = install_deferring_handlers(pending) if checkpoint_path is not None else {}
     model.denoiser.train()
     bar = tqdm(range(steps), desc="diffusion fit", disable=not progress, leave=False)
+    saved_at = None
+
+    def save() -> None:
+        nonlocal saved_at
+        if checkpoint_path is not None and saved_at != model.step:  # once per step: keep the previous
+            save_with_previous(model.state(), checkpoint_path)
+            saved_at = model.step
+
     try:
         for _ in bar:
             value = train_step(model, condition, generator)
@@ -76,17 +88,15 @@ def fit_local(
                 if callback is not None:
                     callback(model.step, value)
             except KeyboardInterrupt:
-                if checkpoint_path is not None:
-                    model.save(checkpoint_path)
+                save()
                 raise
             if pending:
                 break
             if progress and model.step % 50 == 0:
                 bar.set_postfix(loss=f"{value:.4f}")
-            if checkpoint_path is not None and model.step % checkpoint_every == 0:
-                model.save(checkpoint_path)
-        if checkpoint_path is not None:
-            model.save(checkpoint_path)
+            if model.step % checkpoint_every == 0:
+                save()
+        save()
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)

@@ -218,11 +218,14 @@ class TrajectoryDiffusion(torch.nn.Module):
                 torch's global RNG (then a resumed run is not bit-identical).
             progress: show a tqdm bar.
             checkpoint_path: if given, save there (atomically) every ``checkpoint_every`` steps,
-                at the end, and on interruption.
+                at the end, and on interruption, keeping the checkpoint before as
+                ``<name>.prev.pt`` (:func:`~torchrl_coda.checkpoint.save_with_previous`).
             checkpoint_every: steps between periodic checkpoints.
             callback: called as ``callback(step, loss)`` after every step.
             resume_from: a checkpoint written by :meth:`save` / a previous fit to continue from.
-                Its generator state is loaded into ``generator`` (or a new generator).
+                Its generator state is loaded into ``generator`` (or a new generator). If it
+                cannot be read, its ``<name>.prev.pt`` is, with a
+                :class:`~torchrl_coda.checkpoint.CheckpointFallbackWarning` naming the step.
             distributed: a :class:`~torchrl_coda.diffusion.distributed.DistributedConfig`: fit
                 data-parallel over the ``torch.distributed`` process group (DDP, the global
                 batch sharded over ranks, one seeded stream per shard;
@@ -357,6 +360,21 @@ class TrajectoryDiffusion(torch.nn.Module):
             ValueError: a truncated/corrupt file, or not a ``TrajectoryDiffusion`` checkpoint.
         """
         state = load_checkpoint(path, map_location if map_location is not None else "cpu")
+        return cls.from_state(state, path, device=device)
+
+    @classmethod
+    def from_state(cls, state: dict, path: str | os.PathLike = "<state>",
+                   device: str | torch.device | None = None) -> "TrajectoryDiffusion":
+        """Rebuild a model from a checkpoint dict already read (:meth:`load` reads and calls this).
+
+        Args:
+            state: a :meth:`state` dict.
+            path: the file it was read from, for the errors.
+            device: where the rebuilt model lives (default CPU).
+
+        Raises:
+            ValueError: not a ``TrajectoryDiffusion`` checkpoint, or an invalid config/layout.
+        """
         require_model_checkpoint(state, path)
         try:
             config = DiffusionConfig.from_dict(state["config"])

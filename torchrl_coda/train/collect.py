@@ -24,6 +24,13 @@ counters) written atomically (temp file + ``os.replace``). An episode still runn
 cut there and marked ``truncated`` (choose ``checkpoint_every`` as a multiple of the episode length to
 avoid cuts). A run resumed from a checkpoint therefore produces exactly the data of an uninterrupted run.
 
+**Two checkpoints while training.** ``<out>/checkpoint.pt`` and the one before it,
+``<out>/checkpoint.prev.pt`` (:func:`~torchrl_coda.checkpoint.save_with_previous`): a latest checkpoint
+that cannot be read costs the ``checkpoint_every`` env steps since the previous one (redone, with a
+warning; the data are the same), not the whole run. The older one is deleted before each new one is
+written, so the peak disk use stays at two checkpoints, as with one file and its temporary copy; the
+previous is deleted once the datasets and ``summary.json`` are written.
+
 This module holds the training phase, :func:`collect` and the CLI; the settings are in
 :mod:`torchrl_coda.train.collect_config`, the seeded envs, rollouts and evaluation in
 :mod:`torchrl_coda.train.collect_env`, and the snapshot selection and vault writing in
@@ -45,7 +52,13 @@ from torchrl.collectors import Collector
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from tqdm.auto import tqdm
 
-from torchrl_coda.checkpoint import atomic_save
+from torchrl_coda.checkpoint import (
+    atomic_write_json,
+    checkpoint_exists,
+    load_latest_or_previous,
+    previous_path,
+    save_with_previous,
+)
 from torchrl_coda.cli import ArgumentParser, field_descriptions, name_the_flag, show_default
 from torchrl_coda.data.keys import GROUP
 from torchrl_coda.train.behaviour import MATD3, MATD3Config
@@ -119,13 +132,13 @@ def _train(cfg: CollectConfig, state: dict | None, ckpt: Path, log) -> dict | No
         state["wall_s"] += time.perf_counter() - t0
         state.update(learner=learner.state_dict(), buffer=rb.state_dict(), rng=_rng_state(),
                      debt=debt, config=cfg.signature(), phase="train")
-        atomic_save(state, ckpt)
+        save_with_previous(state, ckpt)
         if cfg.stop_after is not None and state["step"] >= cfg.stop_after and state["step"] < cfg.total_steps:
             bar.close()
             return None
     bar.close()
     state["phase"] = "datasets"
-    atomic_save(state, ckpt)
+    save_with_previous(state, ckpt)
     return state
 
 
@@ -158,7 +171,8 @@ def collect(cfg: CollectConfig, *, resume: bool = True, log=None) -> dict[str, d
 
     Args:
         cfg: settings.
-        resume: continue from ``<out>/checkpoint.pt`` if it exists (its config must match).
+        resume: continue from ``<out>/checkpoint.pt`` if it exists (its config must match), or from
+            ``<out>/checkpoint.prev.pt``, with a warning, if the latest cannot be read.
         log: optional ``callable(str)`` for progress messages (the CLI passes ``tqdm.write``).
 
     Returns:
@@ -169,10 +183,10 @@ def collect(cfg: CollectConfig, *, resume: bool = True, log=None) -> dict[str, d
     out.mkdir(parents=True, exist_ok=True)
     ckpt = out / "checkpoint.pt"
     state = None
-    if resume and ckpt.exists():
-        state = torch.load(ckpt, weights_only=False)
+    if resume and checkpoint_exists(ckpt):
+        state, which, _ = load_latest_or_previous(ckpt, unit="env steps")
         if state.get("config") != cfg.signature():
-            raise ValueError(f"{ckpt} was written with a different configuration; use another --out "
+            raise ValueError(f"{which} was written with a different configuration; use another --out "
                              "or --no-resume")
         log(f"resuming from step {state['step']}")
     if state is None or state.get("phase") == "train":
@@ -189,7 +203,8 @@ def collect(cfg: CollectConfig, *, resume: bool = True, log=None) -> dict[str, d
                                              "return_min", "return_max", "snapshot_train_step",
                                              "snapshot_eval_return")} for uid, c in cards.items()},
     }
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    atomic_write_json(out / "summary.json", summary)
+    previous_path(ckpt).unlink(missing_ok=True)  # the run is complete: one checkpoint is enough
     plot_eval_curve(summary, out / "eval_curve.png", title=f"{cfg.vault_name}: MATD3 training run")
     return cards
 

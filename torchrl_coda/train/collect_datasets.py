@@ -8,8 +8,6 @@ episode as Replay, and writes each as a vault with its JSON card (rules in
 
 from __future__ import annotations
 
-import json
-import os
 from pathlib import Path
 
 import torch
@@ -17,6 +15,7 @@ from tensordict import TensorDict
 from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
+from torchrl_coda.checkpoint import atomic_write_json
 from torchrl_coda.data.keys import GROUP
 from torchrl_coda.data.vault import EPISODE, episode_returns, transitions_to_leaves, write_vault
 from torchrl_coda.train.behaviour import MATD3
@@ -164,8 +163,6 @@ def _save(cfg, out: Path, uid: str, td: TensorDict, cards: dict, log, **extra) -
     leaves = transitions_to_leaves(td)
     write_vault(out, uid, leaves, overwrite=True)
     card = _card(cfg, uid, td, leaves, **extra)
-    tmp = out / f".{uid}.json.tmp"
-    tmp.write_text(json.dumps(card, indent=1))
-    os.replace(tmp, out / f"{uid}.json")
+    atomic_write_json(out / f"{uid}.json", card)
     cards[uid] = card
     log(f"{uid}: {card['episodes']} episodes, return {card['return_mean']:.1f} ± {card['return_std']:.1f}")

@@ -16,7 +16,10 @@
 Logs go through a TorchRL ``CSVLogger`` (``<run_dir>/csv``); ``<run_dir>/summary.json`` holds the
 config, every logged scalar, every evaluation and the timings, and ``curve.png`` the learning curve.
 ``<run_dir>/checkpoint.pt`` (atomic, every ``checkpoint_every`` updates, and on SIGINT/SIGTERM) holds
-everything a resumed run needs to continue exactly as the uninterrupted one.
+everything a resumed run needs to continue exactly as the uninterrupted one; the checkpoint before it
+is kept as ``checkpoint.prev.pt``, which a re-run resumes from (with a warning naming its step) when the
+latest cannot be read (:func:`~torchrl_coda.checkpoint.load_latest_or_previous`). A ``summary.json``
+that cannot be read is rebuilt from the final checkpoint, with a warning.
 
 The configuration (:class:`MaMuJoCoTrainConfig`, :func:`arm_name`, :func:`run_dir`) is in
 :mod:`torchrl_coda.train.mamujoco_config`, the vault / env helpers (:func:`load_windows`,
@@ -28,7 +31,6 @@ The configuration (:class:`MaMuJoCoTrainConfig`, :func:`arm_name`, :func:`run_di
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 import signal
 import subprocess
@@ -40,7 +42,14 @@ from tensordict import TensorDictBase
 from torchrl.objectives import SoftUpdate
 from tqdm.auto import tqdm
 
-from torchrl_coda.checkpoint import atomic_save, install_deferring_handlers, load_checkpoint
+from torchrl_coda.checkpoint import (
+    atomic_write_json,
+    checkpoint_exists,
+    install_deferring_handlers,
+    load_latest_or_previous,
+    read_json_or_none,
+    save_with_previous,
+)
 from torchrl_coda.data.keys import SYNTHETIC
 from torchrl_coda.diffusion.guidance import PolicyGuidance, pool_log_likelihood
 from torchrl_coda.modules.critics import TwinCritic, TwinCriticConfig
@@ -252,23 +261,31 @@ def _scalars(out: TensorDictBase, batch: TensorDictBase) -> dict:
 
 
 def train_mamujoco(cfg: MaMuJoCoTrainConfig, progress: bool = True) -> dict:
-    """Run (or resume, or skip if finished) one configuration; returns its summary dict."""
+    """Run (or resume, or skip if finished) one configuration; returns its summary dict.
+
+    Resumes from ``checkpoint.pt`` or, if it cannot be read, from ``checkpoint.prev.pt`` (a
+    :class:`~torchrl_coda.checkpoint.CheckpointFallbackWarning` names its step).
+
+    Raises:
+        ValueError: the checkpoint was written by another configuration, or neither checkpoint can
+            be read (one line naming both files).
+    """
     from torchrl.record.loggers import CSVLogger
 
     torch.set_num_threads(cfg.threads)
     folder = run_dir(cfg)
     summary_path, ckpt_path = folder / "summary.json", folder / "checkpoint.pt"
-    if summary_path.exists():
-        summary = json.loads(summary_path.read_text())
-        if summary.get("finished") and summary["config"]["updates"] == cfg.updates:
-            return summary
+    summary = read_json_or_none(summary_path, "the run's summary is rebuilt from its checkpoint")
+    if summary is not None and summary.get("finished") and summary["config"]["updates"] == cfg.updates:
+        return summary
     folder.mkdir(parents=True, exist_ok=True)
     t_setup = time.perf_counter()
     run = _Run(cfg)
     resumed_from = None
-    if ckpt_path.exists():
-        run.load_state_dict(load_checkpoint(ckpt_path))
+    if checkpoint_exists(ckpt_path):
+        run.load_state_dict(load_latest_or_previous(ckpt_path, unit="updates")[0])
         resumed_from = run.step
+    saved_at = resumed_from
     t_setup = time.perf_counter() - t_setup
     logger = CSVLogger(exp_name="csv", log_dir=str(folder))
     pending: list[int] = []
@@ -293,19 +310,21 @@ def train_mamujoco(cfg: MaMuJoCoTrainConfig, progress: bool = True) -> dict:
                           f"eval return {entry['mean']:.1f}")
             bar.update(1)
             if run.step % cfg.checkpoint_every == 0 or pending:
-                atomic_save(run.state_dict(), ckpt_path)
+                save_with_previous(run.state_dict(), ckpt_path)
+                saved_at = run.step
             if pending:
                 break
     finally:
         bar.close()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-    atomic_save(run.state_dict(), ckpt_path)  # the final weights too
+    if saved_at != run.step:  # the final weights too (once: a second save would rotate away the previous)
+        save_with_previous(run.state_dict(), ckpt_path)
     if pending:
         os.kill(os.getpid(), pending[0])
         raise SystemExit(128 + pending[0])
     summary = _summary(run, resumed_from, t_setup)
-    summary_path.write_text(json.dumps(summary, indent=1))
+    atomic_write_json(summary_path, summary)
     _plot(run, folder / "curve.png")
     return summary
 

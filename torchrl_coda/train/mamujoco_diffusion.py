@@ -13,7 +13,10 @@
    which every run summary carries;
 4. a model at the path is loaded only if its recorded fit spec (:func:`fit_spec`: the diffusion
    config, the observation mode, the hold-out, the fit length, the dataset) is the one asked for;
-   otherwise a ``ValueError`` names the fields that differ.
+   otherwise a ``ValueError`` names the fields that differ;
+5. a fit interrupted (the ``.pt`` without its ``.json`` record) resumes from its checkpoint or, if that
+   cannot be read, from the one before (``<model>.prev.pt``, with a warning naming its step), which is
+   deleted once the record is written. An unreadable record counts as an interrupted fit.
 """
 
 from __future__ import annotations
@@ -25,6 +28,13 @@ from pathlib import Path
 
 import torch
 
+from torchrl_coda.checkpoint import (
+    atomic_write_json,
+    checkpoint_exists,
+    load_latest_or_previous,
+    previous_path,
+    read_json_or_none,
+)
 from torchrl_coda.data.datasets import open_vault
 from torchrl_coda.diffusion.config import DiffusionConfig
 from torchrl_coda.diffusion.loss import EDMLossConfig
@@ -162,27 +172,32 @@ def fit_or_load_diffusion(cfg, data=None, progress: bool = True) -> tuple[Trajec
         ``"fitted_now"``.
 
     Raises:
-        ValueError: the model at the path was fitted with another spec (:func:`check_fit_spec`).
+        ValueError: the model at the path was fitted with another spec (:func:`check_fit_spec`), the
+            finished model cannot be read, or an interrupted fit's checkpoint and its previous cannot.
     """
     path = cfg.model_path()
     record_path, history_path = path.with_suffix(".json"), path.with_name(path.stem + "_fit.json")
     device = resolve_device(cfg.device)
     wanted = fit_spec(cfg)
     fit, held_out = fit_data(cfg, data)
-    if path.exists() and record_path.exists():
-        info = json.loads(record_path.read_text())
+    info = read_json_or_none(record_path, "the fit counts as interrupted and resumes from its checkpoint") \
+        if path.exists() else None
+    if info is not None:
         check_fit_spec(path, info.get("spec"), wanted)
-        model = sampling_in(TrajectoryDiffusion.load(path, device=device), cfg)
+        model = sampling_in(_load_finished(path, record_path, device), cfg)
         model.prepare_data(fit)  # index the data (the normaliser stays as fitted)
         return model, {**info, "fitted_now": False}
     index = _observation_index(cfg)
     reference, simulator = _judge(cfg, fit, held_out) or (None, None)
     t0 = time.perf_counter()
     gen = torch.Generator().manual_seed(FIT_SEED)
-    history = json.loads(history_path.read_text()) if history_path.exists() and path.exists() else []
+    resuming = checkpoint_exists(path)
+    history = (read_json_or_none(history_path, "the fit's history restarts empty") or []) if resuming else []
     with torch.random.fork_rng(devices=[]):  # the run that fits draws the same batches as the others
-        if path.exists():  # an interrupted fit: continue it
-            model = TrajectoryDiffusion.load(path, device=device)
+        if resuming:  # an interrupted fit: continue it (from the previous checkpoint if the latest is unreadable)
+            state, resume_from, _ = load_latest_or_previous(path, map_location="cpu", unit="fit steps")
+            model = TrajectoryDiffusion.from_state(state, resume_from, device=device)
+            history = [e for e in history if e["step"] <= model.step]  # entries of redone steps are redone
         else:
             model = TrajectoryDiffusion.from_data(fit, diffusion_config(cfg), device=device, seed=FIT_SEED,
                                                   observation_index=index)
@@ -193,9 +208,9 @@ def fit_or_load_diffusion(cfg, data=None, progress: bool = True) -> tuple[Trajec
             logger = CSVLogger(exp_name="csv", log_dir=str(path.with_name(path.stem + "_fit")))
             monitor = FitMonitor(model, reference, simulator, cfg.diffusion_realism_every,
                                  cfg.diffusion_realism_windows, logger, history,
-                                 on_entry=lambda h: history_path.write_text(json.dumps(h, indent=1)))
-        if path.exists():
-            model.fit(fit, resume_from=path, checkpoint_path=path, progress=progress, callback=monitor)
+                                 on_entry=lambda h: atomic_write_json(history_path, h))
+        if resuming:
+            model.fit(fit, resume_from=resume_from, checkpoint_path=path, progress=progress, callback=monitor)
         else:
             model.fit(steps=cfg.diffusion_fit_steps, generator=gen, checkpoint_path=path, progress=progress,
                       callback=monitor)
@@ -209,12 +224,22 @@ def fit_or_load_diffusion(cfg, data=None, progress: bool = True) -> tuple[Trajec
         info["realism"] = final_realism(model, reference, simulator)
     if monitor is not None and monitor.history:
         plot_fit(monitor.history, path.with_name(path.stem + "_fit.png"))
-    record_path.write_text(json.dumps(info, indent=1))
+    atomic_write_json(record_path, info)
+    previous_path(path).unlink(missing_ok=True)  # the fit is finished: its record marks the model at path
     info = json.loads(record_path.read_text())  # the record as every later run reads it (lists, not tuples)
     # every run samples from the model as loaded from the file, the one that fitted it included
     model = sampling_in(TrajectoryDiffusion.load(path, device=device), cfg)
     model.prepare_data(fit)
     return model, {**info, "fitted_now": True}
+
+
+def _load_finished(path: Path, record_path: Path, device) -> TrajectoryDiffusion:
+    """The finished model at ``path``; an unreadable file is a ``ValueError`` naming it and the remedy."""
+    try:
+        return TrajectoryDiffusion.load(path, device=device)
+    except ValueError as err:
+        raise ValueError(f"the fitted diffusion model {path} cannot be read ({err}); delete it and {record_path} "
+                         "to refit it") from err
 
 
 def realism_judge(cfg, data=None) -> tuple[RealismReference, MuJoCoSimulator | None] | None:

@@ -21,6 +21,7 @@ from collections import defaultdict
 from collections.abc import Sequence
 from pathlib import Path
 
+from torchrl_coda.checkpoint import read_json_or_none
 from torchrl_coda.train.mamujoco_config import arm_name
 from torchrl_coda.train.paired import paired_difference, seeds_to_finals
 
@@ -66,8 +67,8 @@ def collect_runs(root: str | Path) -> list[dict]:
     """Every finished run's summary under ``root`` (``<root>/<dataset>/<arm>/seed<k>/summary.json``)."""
     runs = []
     for path in sorted(Path(root).glob("*/*/seed*/summary.json")):
-        s = json.loads(path.read_text())
-        if s.get("finished"):
+        s = read_json_or_none(path, "the run is left out (re-run it to rewrite its summary)")
+        if s is not None and s.get("finished"):
             s["path"] = str(path.parent)
             s["finished_at"] = path.stat().st_mtime  # the summary is written when the run ends
             runs.append(s)

@@ -20,6 +20,7 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+from torchrl_coda.checkpoint import checkpoint_exists
 from torchrl_coda.train.mamujoco_config import MaMuJoCoTrainConfig, run_dir
 
 __all__ = ["grid_configs", "run_status", "train_command", "fit_command", "grid_commands", "run_grid"]
@@ -61,7 +62,7 @@ def grid_configs(
 
 
 def run_status(cfg: MaMuJoCoTrainConfig) -> str:
-    """``"finished"``, ``"interrupted"`` (a checkpoint, no summary) or ``"new"``."""
+    """``"finished"``, ``"interrupted"`` (a checkpoint or its previous, no summary) or ``"new"``."""
     folder = run_dir(cfg)
     summary = folder / "summary.json"
     if summary.exists():
@@ -71,7 +72,7 @@ def run_status(cfg: MaMuJoCoTrainConfig) -> str:
             s = {}
         if s.get("finished") and s.get("config", {}).get("updates") == cfg.updates:
             return "finished"
-    return "interrupted" if (folder / "checkpoint.pt").exists() else "new"
+    return "interrupted" if checkpoint_exists(folder / "checkpoint.pt") else "new"
 
 
 def _flags(cfg: MaMuJoCoTrainConfig, fields: Sequence[str] | None = None) -> list[str]:
