@@ -8,6 +8,8 @@ from pathlib import Path
 
 import torch
 
+from helpers import timeout
+
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -32,7 +34,7 @@ def test_learner_benchmark_quick(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.run(
         [sys.executable, str(REPO / "benchmarks" / "learner.py"), "--quick", "--threads", "1", "--out", str(out)],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=120,
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout(120),
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     r = json.loads(out.read_text())
@@ -63,7 +65,7 @@ def test_sampler_benchmark_quick(tmp_path):
     proc = subprocess.run(  # --shards 2: the rows of 2 shards on 2 threads are timed too
         [sys.executable, str(REPO / "benchmarks" / "sampler.py"), "--threads", "1", "--shards", "2", "--n", "8",
          "--repeats", "2", "--autocast", "bfloat16", "--out", str(out)],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=180,
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout(180),
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     r = json.loads(out.read_text())
@@ -95,7 +97,7 @@ def test_collect_steps_benchmark_quick(tmp_path):
     proc = subprocess.run(
         [sys.executable, str(REPO / "benchmarks" / "collect_steps.py"), "--quick", "--scenarios", "2halfcheetah",
          "--out", str(out)],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=300,
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout(300),
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     r = json.loads(out.read_text())

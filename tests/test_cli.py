@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from helpers import timeout
 from torchrl_coda.cli import (
     ArgumentParser,
     check_vault,
@@ -277,7 +278,7 @@ def test_check_vault_names_the_flag_and_the_available_datasets(tmp_path):
 def _script(name: str, *args: str, tmp_path: Path) -> subprocess.CompletedProcess:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "TORCHRL_CODA_VAULT_CACHE": str(tmp_path / "cache")}
     return subprocess.run([sys.executable, str(REPO / "examples" / name), *args], cwd=tmp_path, env=env,
-                          capture_output=True, text=True, timeout=120)
+                          capture_output=True, text=True, timeout=timeout(120))
 
 
 def test_train_script_unknown_dataset_is_one_line_before_any_work(tmp_path):

@@ -10,6 +10,7 @@ pytest.importorskip("tensorstore")
 
 from torchrl.data.datasets import BaseDatasetExperienceReplay, load_dataset  # noqa: E402
 
+from helpers import timeout  # noqa: E402
 from torchrl_coda.data.datasets import MARKER, VaultDataset, VaultDatasetConfig  # noqa: E402
 from torchrl_coda.data.vault import write_vault  # noqa: E402
 
@@ -195,9 +196,9 @@ def test_concurrent_builds_of_one_cache(tmp_path):
              for _ in range(2)]
     for p in procs:
         p.start()
-    results = [out.get(timeout=120) for _ in procs]
+    results = [out.get(timeout=timeout(120)) for _ in procs]
     for p in procs:
-        p.join(timeout=60)
+        p.join(timeout=timeout(60))
     assert results == [("ok", sum(LENGTHS))] * 2
     data = VaultDataset(tmp_path / "v.vlt", "toy", batch_size=4, root=tmp_path / "cache")
     assert len(data) == sum(LENGTHS)

@@ -24,6 +24,7 @@ import torch
 import torch.distributed
 
 import distributed_worker as worker
+from helpers import timeout
 from torchrl_coda import SyntheticConfig, SyntheticSource
 from torchrl_coda.diffusion.distributed import (
     DistributedConfig,
@@ -53,7 +54,7 @@ def torchrun(out: Path, *args: str) -> list[dict]:
     env["OMP_NUM_THREADS"] = "1"
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
            str(TESTS / "distributed_worker.py"), "--out", str(out), *args]
-    proc = subprocess.run(cmd, cwd=TESTS.parent, env=env, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(cmd, cwd=TESTS.parent, env=env, capture_output=True, text=True, timeout=timeout(600))
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-5000:]
     return [torch.load(out / f"rank{r}.pt", weights_only=False) for r in range(2)]
 

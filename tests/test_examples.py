@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from helpers import timeout
 from torchrl_coda import TrajectoryDiffusion
 
 REPO = Path(__file__).resolve().parents[1]
@@ -23,7 +24,7 @@ def test_torchrl_dropin_quick(tmp_path, data):
     extra = ["--vault", str(tmp_path / "absent.vlt")] if data == "random_rollouts" else []
     proc = subprocess.run(
         [sys.executable, str(REPO / "examples" / "torchrl_dropin.py"), "--quick", "--out", str(out), *extra],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=120,
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout(120),
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(out.read_text())
@@ -42,7 +43,7 @@ def test_mamujoco_steering_quick(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
     proc = subprocess.run(
         [sys.executable, str(REPO / "examples" / "mamujoco_steering.py"), "--quick", "--out", str(tmp_path)],
-        cwd=REPO, env=env, capture_output=True, text=True, timeout=180,
+        cwd=REPO, env=env, capture_output=True, text=True, timeout=timeout(180),
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads((tmp_path / "steering.json").read_text())
@@ -67,7 +68,7 @@ def test_distributed_diffusion_two_processes(tmp_path, autocast):
          str(REPO / "examples" / "distributed_diffusion.py"), "--vault", str(tmp_path / "none.vlt"),
          "--steps", "3", "--batch-size", "8", "--num-windows", "6", "--out", str(out),
          *(["--autocast", autocast] if autocast else [])],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
+        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=timeout(300),
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(out.with_suffix(".json").read_text())

@@ -7,6 +7,8 @@ import warnings
 
 import pytest
 
+from helpers import timeout
+
 
 @pytest.mark.parametrize("old,new,name", [
     ("torchrl_coda.data.collect", "torchrl_coda.train.collect", "CollectConfig"),
@@ -33,6 +35,6 @@ def test_make_polynomial_dataset_moved_to_envs():
 def test_old_collect_command_still_runs():
     with warnings.catch_warnings():
         proc = subprocess.run([sys.executable, "-m", "torchrl_coda.data.collect", "--help"],
-                              capture_output=True, text=True, timeout=120)
+                              capture_output=True, text=True, timeout=timeout(120))
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "--total-steps" in proc.stdout and "default:" in proc.stdout

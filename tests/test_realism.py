@@ -12,6 +12,7 @@ import torch
 
 pytest.importorskip("gymnasium_robotics")
 
+from helpers import timeout  # noqa: E402
 from torchrl_coda.data.datasets import DEFAULT_VAULT  # noqa: E402
 from torchrl_coda.envs import make_mamujoco_env  # noqa: E402
 from torchrl_coda.envs.mamujoco_physics import MuJoCoSimulator, mamujoco_observation_index  # noqa: E402
@@ -183,7 +184,7 @@ def test_realism_example_writes_json_and_png_and_checks(tmp_path):
     args = ["--model", str(cfg.model_path()), "--vault", str(root), "--dataset", "Tiny", "--held-out-episodes", "2",
             "--windows", "16", "--out", str(tmp_path / "out"), "--check"]
     envvars = {**os.environ, "OMP_NUM_THREADS": "1"}
-    proc = subprocess.run(script + args, cwd=repo, env=envvars, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(script + args, cwd=repo, env=envvars, capture_output=True, text=True, timeout=timeout(300))
     assert proc.returncode == 1, proc.stderr[-3000:]  # a 4-step model misses the thresholds
     assert "realism check failed: state_error" in proc.stderr
     result = json.loads((tmp_path / "out" / "realism.json").read_text())
@@ -192,7 +193,7 @@ def test_realism_example_writes_json_and_png_and_checks(tmp_path):
     assert result["synthetic"]["windows"] == 16 and (tmp_path / "out" / "realism.png").stat().st_size > 10_000
     assert len(result["synthetic_headlines"]) == 3 and "**synthetic, mean**" in (tmp_path / "out" / "table.md").read_text()
     bad = subprocess.run(script + ["--model", str(tmp_path / "absent.pt")], cwd=repo, env=envvars,
-                         capture_output=True, text=True, timeout=120)
+                         capture_output=True, text=True, timeout=timeout(120))
     assert bad.returncode == 2 and "no such file" in bad.stderr and "Traceback" not in bad.stderr
 
 

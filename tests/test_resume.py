@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from helpers import random_episodes
+from helpers import random_episodes, timeout
 from torchrl_coda.diffusion.model import DiffusionConfig, TrajectoryDiffusion, load_checkpoint
 from torchrl_coda.diffusion.sampler import HeunSamplerConfig  # noqa: F401 (used by CONFIG)
 from torchrl_coda.diffusion.unet1d import UNet1DConfig  # noqa: F401 (used by CONFIG)
@@ -160,13 +160,13 @@ def test_sigterm_in_a_subprocess_saves_a_checkpoint_that_resumes(tmp_path):
     proc = subprocess.Popen([sys.executable, "-c", script], env=env, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 60
+        deadline = time.monotonic() + timeout(60)
         while not ready.exists():
             assert proc.poll() is None, proc.communicate()
             assert time.monotonic() < deadline, "the fitting subprocess never reached step 5"
             time.sleep(0.02)
         proc.send_signal(signal.SIGTERM)
-        out, err = proc.communicate(timeout=60)
+        out, err = proc.communicate(timeout=timeout(60))
     finally:
         if proc.poll() is None:
             proc.kill()
