@@ -70,7 +70,6 @@ def worker(args) -> None:
 
     from torchrl_coda import DiffusionConfig, PolicyGuidance, TrajectoryDiffusion, TrajectoryLayout
     from torchrl_coda.diffusion.distributed import sample_channels_distributed
-    from torchrl_coda.diffusion.sampler import HeunSamplerConfig
     from torchrl_coda.modules import GRUActor, GRUActorConfig
 
     torch.set_num_threads(args.threads)
@@ -83,8 +82,9 @@ def worker(args) -> None:
     device = torch.device("cuda", local) if cuda else torch.device("cpu")
 
     layout = TrajectoryLayout(n_agents=2, obs_dim=12, action_dim=3, state_dim=17)
-    config = DiffusionConfig(horizon=args.horizon, sample_batch_size=max(args.n, 1),
-                             sampler=HeunSamplerConfig(num_steps=args.steps))
+    # the paper's network (width 16): the committed throughput was measured with it
+    config = DiffusionConfig.paper(horizon=args.horizon, sample_batch_size=max(args.n, 1),
+                                   sampler={"num_steps": args.steps})
     model = TrajectoryDiffusion(layout, config, seed=0, device=device).eval()
     g = torch.Generator().manual_seed(0)  # a normaliser fitted on stand-in data, the same on every rank
     fake = torch.randn(20_000, layout.num_channels, generator=g)

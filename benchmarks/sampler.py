@@ -224,7 +224,8 @@ def k_diffusion_heun(kds, denoiser, shape: tuple, sigmas32: torch.Tensor, s, dev
 def benchmark_model(n: int, horizon: int, device: torch.device, network: str = "paper"):
     """``(layout, config, model)``: the benchmark's 2HalfCheetah-shaped ``TrajectoryDiffusion``.
 
-    ``network="paper"``: paper defaults (width 16, 2 levels, N = 40, all 49 channels);
+    ``network="paper"``: the paper's settings (``DiffusionConfig.paper``: width 16, 2 levels, N = 40,
+    all 49 channels);
     ``"mamujoco"``: the MaMuJoCo generator's defaults (``MaMuJoCoTrainConfig``'s ``diffusion_*``:
     width 64, z-score normaliser, observations derived from the state, 25 channels).
     ``sample_batch_size = n``. Untrained, but its weights are perturbed (seeded) so that the
@@ -238,7 +239,7 @@ def benchmark_model(n: int, horizon: int, device: torch.device, network: str = "
         config = dataclasses.replace(diffusion_config(MaMuJoCoTrainConfig(seq_len=horizon - 1)), sample_batch_size=n)
         index = [[4, 13, 3, 12, 2, 11, 5, 0, 1, 8, 9, 10], [7, 16, 6, 15, 5, 14, 2, 0, 1, 8, 9, 10]]
     elif network == "paper":
-        config = DiffusionConfig(horizon=horizon, sample_batch_size=n)
+        config = DiffusionConfig.paper(horizon=horizon, sample_batch_size=n)
     else:
         raise ValueError(f"unknown --network {network!r}: 'paper' or 'mamujoco'")
     layout = TrajectoryLayout(n_agents=2, obs_dim=12, action_dim=3, state_dim=17, observation_index=index)
@@ -266,7 +267,8 @@ def main() -> dict:
     p.add_argument("--autocast", default=None, choices=["bfloat16"],
                    help="also time unguided/guided sampling with DiffusionConfig(autocast=...) (rows *_bf16)")
     p.add_argument("--network", default="paper", choices=["paper", "mamujoco"],
-                   help="paper: width 16, 49 channels; mamujoco: the MaMuJoCo generator's defaults (width 64, 25 channels)")
+                   help="paper: DiffusionConfig.paper() (width 16, 49 channels); mamujoco: the MaMuJoCo generator, "
+                        "DiffusionConfig's defaults with observations derived (width 64, 25 channels)")
     p.add_argument("--out", default="benchmarks/results/sampler.json")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
@@ -352,7 +354,7 @@ def main() -> dict:
         rows["guided_shards"] = lambda: sample_channels_distributed(model, n, seed=0, config=on_threads,
                                                                     guidance=guidance)
         rows["unguided_shards_untraced"] = lambda: sample_channels_distributed(untraced, n, seed=0, config=on_threads)
-        fitter = TrajectoryDiffusion(layout, DiffusionConfig(horizon=args.horizon, batch_size=n - n % shards),
+        fitter = TrajectoryDiffusion(layout, dataclasses.replace(config, batch_size=n - n % shards),
                                      device=device, seed=0)
         fitter.denoiser.load_state_dict(trainee.state_dict())
         fitter.normalizer.load_state_dict(model.normalizer.state_dict())

@@ -7,7 +7,8 @@
         examples/distributed_diffusion.py --device cuda ...                       # on each of 2 hosts
 
 Every rank runs this script. It joins the process group (NCCL with ``--device cuda``, gloo on CPU),
-builds the same model from the same vault on every rank, fits it with ``DistributedDataParallel``
+builds the same model from the same vault on every rank (``DiffusionConfig``'s defaults, observations
+derived from the state by MaMuJoCo's map), fits it with ``DistributedDataParallel``
 (``fit(..., distributed=DistributedConfig(seed))``: the global batch of ``--batch-size`` windows is
 sharded into one seeded stream per rank; rank 0 writes the checkpoint), then generates ``--n``
 windows sharded across the ranks and gathered on every rank (``sample_distributed``), guided by an
@@ -30,6 +31,7 @@ import torch.distributed as dist
 from torchrl_coda import DiffusionConfig, PolicyGuidance, TrajectoryDiffusion
 from torchrl_coda.cli import ArgumentParser, check_vault, user_errors
 from torchrl_coda.diffusion.distributed import DistributedConfig, sample_distributed
+from torchrl_coda.envs.mamujoco_physics import mamujoco_observation_index
 from torchrl_coda.modules import GRUActor, GRUActorConfig
 from torchrl_coda.utils import resolve_device
 
@@ -86,9 +88,9 @@ def main(argv=None) -> dict:
     rank, world = dist.get_rank(), dist.get_world_size()
     try:
         data = offline_data(a.vault, a.uid, a.seed)  # every rank: the same data
-        config = DiffusionConfig(horizon=21, batch_size=a.batch_size, autocast=a.autocast)
-        model = TrajectoryDiffusion.from_data(data, config,
-                                              seed=a.seed, device=device)
+        config = DiffusionConfig(horizon=21, batch_size=a.batch_size, autocast=a.autocast)  # the realistic defaults
+        model = TrajectoryDiffusion.from_data(data, config, seed=a.seed, device=device,
+                                              observation_index=mamujoco_observation_index())  # derived observations
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         t0 = time.perf_counter()
         losses = model.fit(steps=a.steps, distributed=DistributedConfig(seed=a.seed), progress=rank == 0,

@@ -1,9 +1,10 @@
 """On-policy steering on MaMuJoCo 2HalfCheetah (paper Fig. "On-policy steering", DESIGN §8.2).
 
-Fits a trajectory diffusion model (H = 20, paper width 16) on an offline dataset, then samples
-CODA trajectories guided toward two policies for a sweep of guidance scales lambda, and reports
-the mean action log-likelihood of the samples under each policy: the Gaussian surrogate
-``N(a; mu(o), 1)`` summed over the horizon and the agents (lambda = 0 is unguided diffusion).
+Fits a trajectory diffusion model (H = 20, the paper's settings: ``DiffusionConfig.paper``, width 16)
+on an offline dataset, then samples CODA trajectories guided toward two policies for a sweep of
+guidance scales lambda, and reports the mean action log-likelihood of the samples under each
+policy: the Gaussian surrogate ``N(a; mu(o), 1)`` summed over the horizon and the agents
+(lambda = 0 is unguided diffusion).
 
 * ``random``: a freshly initialised per-agent GRU actor (the paper's "Random");
 * ``behaviour``: the dataset's own Good behaviour actors (``policies/Good_actor_<i>.pt`` beside the
@@ -42,7 +43,6 @@ from torchrl_coda import DiffusionConfig, PolicyGuidance, TrajectoryDiffusion
 from torchrl_coda.cli import check_vault, config_from_args, user_errors
 from torchrl_coda.data import load_vault
 from torchrl_coda.diffusion.guidance import policy_log_prob
-from torchrl_coda.diffusion.sampler import HeunSamplerConfig
 from torchrl_coda.envs import make_mamujoco_env
 from torchrl_coda.modules import GRUActor, GRUActorConfig
 from torchrl_coda.modules.behaviour_actors import load_behaviour_actors
@@ -157,9 +157,10 @@ def main(cfg: Config) -> dict:
     torch.manual_seed(cfg.seed)
     data, source_name = offline_data(cfg)
     t0 = time.perf_counter()
-    model = TrajectoryDiffusion.from_data(data, DiffusionConfig(
+    # the paper's settings (width 16, CDF normaliser, ...): the committed steering figures were made with them
+    model = TrajectoryDiffusion.from_data(data, DiffusionConfig.paper(
         horizon=cfg.horizon, lr=cfg.lr, batch_size=cfg.batch_size,
-        sampler=HeunSamplerConfig(num_steps=cfg.sampler_steps)), device=cfg.device)
+        sampler={"num_steps": cfg.sampler_steps}), device=cfg.device)
     losses = model.fit(steps=cfg.diffusion_steps, generator=torch.Generator().manual_seed(cfg.seed))
     fit_seconds = time.perf_counter() - t0
     model.save(os.path.join(cfg.out, "diffusion.pt"))

@@ -38,8 +38,10 @@ from torchrl_coda.cli import ArgumentParser, check_vault, field_descriptions, sh
 from torchrl_coda import CODATransform, DiffusionConfig, TrajectoryDiffusion
 from torchrl_coda.data import VaultDataset
 from torchrl_coda.diffusion.sampler import HeunSamplerConfig
+from torchrl_coda.diffusion.fitting import DEFAULT_FIT_STEPS
 from torchrl_coda.diffusion.unet1d import UNet1DConfig
 from torchrl_coda.envs import make_mamujoco_env
+from torchrl_coda.envs.mamujoco_physics import mamujoco_observation_index
 from torchrl_coda.modules import GRUActor, GRUActorConfig, TwinCritic, TwinCriticConfig
 from torchrl_coda.objectives import MADDPGBCLoss
 from torchrl_coda.utils import resolve_device
@@ -63,8 +65,10 @@ class Config:
         seq_len: window length L, the GRU's training window.
         lr: Adam learning rate of the actor and the critics.
         tau: soft target update rate τ.
-        diffusion_steps: fit steps of the diffusion model.
-        diffusion_width: U-Net width of the diffusion model.
+        diffusion_steps: fit steps of the diffusion model (the library's default fit length,
+            ``DEFAULT_FIT_STEPS``).
+        diffusion_width: U-Net width of the diffusion model (``UNet1DConfig``'s default: the realistic
+            generator's; the paper's is 16).
         sampler_steps: Heun steps of the sampler.
         ratio: synthetic fraction α of each batch.
         refresh_every: updates between regenerations of the synthetic pool.
@@ -85,8 +89,8 @@ class Config:
     seq_len: int = 20  # L, the GRU's training window
     lr: float = 3e-4
     tau: float = 0.005
-    diffusion_steps: int = 5000
-    diffusion_width: int = 16
+    diffusion_steps: int = DEFAULT_FIT_STEPS
+    diffusion_width: int = UNet1DConfig().dim
     sampler_steps: int = 40
     ratio: float = 0.5  # alpha, synthetic fraction of each batch
     refresh_every: int = 1000
@@ -181,9 +185,11 @@ def main(cfg: Config, out: str | None) -> dict:
     if cfg.coda:
         # --- CODA ---
         t1 = time.perf_counter()
+        # the realistic defaults, observations derived from the generated state by MaMuJoCo's map
         model = TrajectoryDiffusion.from_data(data, DiffusionConfig(
             horizon=cfg.seq_len + 1, unet=UNet1DConfig(dim=cfg.diffusion_width),
-            sampler=HeunSamplerConfig(num_steps=cfg.sampler_steps)), device=device)
+            sampler=HeunSamplerConfig(num_steps=cfg.sampler_steps)), device=device,
+            observation_index=mamujoco_observation_index())
         model.fit(steps=cfg.diffusion_steps, generator=torch.Generator().manual_seed(cfg.seed))
         CODATransform(model, actor, ratio=cfg.ratio, refresh_every=cfg.refresh_every,
                       num_trajectories=cfg.num_trajectories, guidance_scale=cfg.guidance_scale,

@@ -11,7 +11,6 @@ from test_guidance_bounds import deterministic, saturated_actions
 from helpers import stateless_pairs
 from torchrl_coda import CODACollector, CODATransform, PolicyGuidance
 from torchrl_coda.diffusion.model import DiffusionConfig, TrajectoryDiffusion
-from torchrl_coda.diffusion.sampler import HeunSamplerConfig
 from torchrl_coda.diffusion.unet1d import UNet1DConfig
 from torchrl_coda.replay.synthetic import (
     AdaptiveScale,
@@ -24,8 +23,8 @@ GRID = (0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)
 
 
 def config(horizon):
-    return DiffusionConfig(horizon=horizon, unet=UNet1DConfig(dim=16), lr=1e-2, batch_size=128, num_knots=64,
-                           sampler=HeunSamplerConfig(num_steps=8))
+    return DiffusionConfig.paper(horizon=horizon, unet=UNet1DConfig(dim=16), lr=1e-2, batch_size=128, num_knots=64,
+                                 sampler={"num_steps": 8})
 
 
 def sliced_episodes(n_episodes, length, generator):

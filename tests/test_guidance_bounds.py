@@ -15,7 +15,6 @@ from helpers import stateless_pairs
 from torchrl_coda import PolicyGuidance
 from torchrl_coda.diffusion.guidance import GuidanceWarning, guidance_schedule, policy_log_prob
 from torchrl_coda.diffusion.model import DiffusionConfig, TrajectoryDiffusion
-from torchrl_coda.diffusion.sampler import HeunSamplerConfig
 from torchrl_coda.diffusion.unet1d import UNet1DConfig
 
 OBS, ACT = ("agent", "observation"), ("agent", "action")
@@ -77,8 +76,8 @@ def saturated_actions(n, generator):
 def model():
     g = torch.Generator().manual_seed(0)
     data = stateless_pairs(saturated_actions(2000, g))
-    cfg = DiffusionConfig(horizon=1, unet=UNet1DConfig(dim=16), lr=1e-2, batch_size=128, num_knots=64,
-                          sampler=HeunSamplerConfig(num_steps=8))
+    cfg = DiffusionConfig.paper(horizon=1, unet=UNet1DConfig(dim=16), lr=1e-2, batch_size=128, num_knots=64,
+                                sampler={"num_steps": 8})  # the CDF normaliser these bounds tests are about
     m = TrajectoryDiffusion.from_data(data, cfg)
     m.fit(steps=150, generator=g, progress=False)
     return m, data

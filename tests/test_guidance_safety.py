@@ -13,7 +13,6 @@ from torchrl.modules import ProbabilisticActor, TanhNormal
 from helpers import random_episodes, stateless_pairs
 from torchrl_coda import PolicyGuidance
 from torchrl_coda.diffusion.model import DiffusionConfig, TrajectoryDiffusion
-from torchrl_coda.diffusion.sampler import HeunSamplerConfig
 from torchrl_coda.diffusion.unet1d import UNet1DConfig
 
 SCALES = [0.0, 0.1, 1.0, 3.0, 10.0]
@@ -21,8 +20,8 @@ OBS, ACT = ("agent", "observation"), ("agent", "action")
 
 
 def config(horizon):
-    return DiffusionConfig(horizon=horizon, unet=UNet1DConfig(dim=16), lr=1e-2, batch_size=128,
-                           num_knots=64, sampler=HeunSamplerConfig(num_steps=8))
+    return DiffusionConfig.paper(horizon=horizon, unet=UNet1DConfig(dim=16), lr=1e-2, batch_size=128,
+                                 num_knots=64, sampler={"num_steps": 8})
 
 
 @pytest.fixture(scope="module")

@@ -11,7 +11,6 @@ from torchrl.modules import ProbabilisticActor, TanhNormal
 from helpers import random_episodes, stateless_pairs
 from torchrl_coda.diffusion.guidance import PolicyGuidance
 from torchrl_coda.diffusion.model import DiffusionConfig, TrajectoryDiffusion
-from torchrl_coda.diffusion.sampler import HeunSamplerConfig
 from torchrl_coda.diffusion.unet1d import UNet1DConfig
 
 MODES = torch.tensor([[0.5, 0.5], [-0.5, -0.5]])
@@ -23,10 +22,9 @@ def mixture(n, generator):
 
 
 def small_config(**kw):
-    base = dict(horizon=1, unet=UNet1DConfig(dim=32), lr=1e-2, batch_size=256,
-                sampler=HeunSamplerConfig(num_steps=20))
+    base = dict(horizon=1, unet=UNet1DConfig(dim=32), lr=1e-2, batch_size=256, sampler={"num_steps": 20})
     base.update(kw)
-    return DiffusionConfig(**base)
+    return DiffusionConfig.paper(**base)  # the polynomial games' settings
 
 
 @pytest.fixture(scope="module")

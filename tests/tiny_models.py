@@ -10,7 +10,6 @@ from tensordict import TensorDict
 
 from helpers import random_episodes, stateless_pairs
 from torchrl_coda.diffusion.model import DiffusionConfig, TrajectoryDiffusion
-from torchrl_coda.diffusion.sampler import HeunSamplerConfig
 from torchrl_coda.diffusion.unet1d import UNet1DConfig
 
 MODES = torch.tensor([[0.5, 0.5], [-0.5, -0.5]])
@@ -22,10 +21,10 @@ def mixture(n, generator):
 
 
 def tiny_config(horizon, **kw):
-    base = dict(horizon=horizon, unet=UNet1DConfig(dim=32), lr=1e-2, batch_size=128,
-                sampler=HeunSamplerConfig(num_steps=10))
+    """The paper's settings (``DiffusionConfig.paper``: the models these tests were tuned on), small."""
+    base = dict(horizon=horizon, unet=UNet1DConfig(dim=32), lr=1e-2, batch_size=128, sampler={"num_steps": 10})
     base.update(kw)
-    return DiffusionConfig(**base)
+    return DiffusionConfig.paper(**base)
 
 
 @lru_cache(maxsize=None)

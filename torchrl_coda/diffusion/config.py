@@ -1,4 +1,11 @@
-"""``DiffusionConfig``: everything that defines a trajectory diffusion model, with paper defaults."""
+"""``DiffusionConfig``: everything that defines a trajectory diffusion model.
+
+The defaults are the generator that passes the MaMuJoCo realism checks (``docs/realism.md``):
+width 64, the z-score normaliser, a cosine learning-rate decay, ``P_mean`` -0.5, churn below
+sigma 5, batches of 256 windows, fitted for :data:`~torchrl_coda.diffusion.fitting.DEFAULT_FIT_STEPS`
+(8000) steps. :meth:`DiffusionConfig.paper` gives the paper's settings (width 16, the CDF
+normaliser, a constant rate, ``P_mean`` -1.2, ``S_max`` 50, batches of 1000).
+"""
 
 from __future__ import annotations
 
@@ -20,23 +27,29 @@ LR_SCHEDULES = ("constant", "cosine")
 class DiffusionConfig:
     """Everything that defines a trajectory diffusion model (paper App. "Diffusion Models").
 
+    The defaults are the realistic generator of ``docs/realism.md`` (for MaMuJoCo it also derives
+    the observations from the state: ``TrajectoryDiffusion.from_data(..., observation_index=...)``);
+    :meth:`paper` gives the paper's settings.
+
     Attributes:
         horizon: H, time steps per trajectory (MaMuJoCo 20, polynomial games 1).
-        unet: denoiser architecture (width 16, 2 levels, kernel 3 by default).
-        loss: training-noise distribution (P_mean -1.2, P_std 1.2).
-        sampler: EDM Algorithm 2 settings (40 steps, sigma in [0.002, 80], rho 7).
+        unet: denoiser architecture (width 64, 2 levels, kernel 3 by default; paper: width 16).
+        loss: training-noise distribution (P_mean -0.5, P_std 1.2 by default; paper: P_mean -1.2).
+        sampler: EDM Algorithm 2 settings (40 steps, sigma in [0.002, 80], rho 7, churn below
+            sigma 5 by default; paper: below 50).
         sigma_data: std of the normalised data; ``None`` estimates it from the data at fit.
         cond_dim: size of the CFG condition (0: unconditional model).
         cond_dropout: probability of dropping the condition in training (paper 0.1).
         lr: Adam learning rate (paper 1e-3 MaMuJoCo, 1e-2 polynomial games).
-        lr_schedule: ``"constant"`` (the paper's) or ``"cosine"``: ``lr * (1 + cos(pi k / K)) / 2``
-            at step k of a fit to K steps (a function of the step, so a resumed fit follows it).
-        batch_size: training batch (paper 1000).
+        lr_schedule: ``"cosine"`` (default): ``lr * (1 + cos(pi k / K)) / 2`` at step k of a fit
+            to K steps (a function of the step, so a resumed fit follows it), or ``"constant"``
+            (the paper's).
+        batch_size: training batch (default 256; paper 1000).
         grad_clip: max gradient norm (``None``: no clipping).
         ema_decay: decay of the weight EMA used for sampling.
         num_knots: CDF knots per channel.
-        normalizer: ``"cdf"`` (the paper's CDF + logit normaliser) or ``"standard"`` (per-channel
-            z-score, which keeps linear links between channels linear).
+        normalizer: ``"standard"`` (default: per-channel z-score, which keeps linear links
+            between channels linear) or ``"cdf"`` (the paper's CDF + logit normaliser).
         state_differences: generate each window's first state and its one-step state differences
             ``(z_t - z_{t-1}) / sd`` instead of the states (normalised units;
             :mod:`torchrl_coda.data.state_differences`); the physics ``s_{t+1} - s_t`` is then
@@ -61,12 +74,12 @@ class DiffusionConfig:
     cond_dim: int = 0
     cond_dropout: float = 0.1
     lr: float = 1e-3
-    lr_schedule: str = "constant"
-    batch_size: int = 1000
+    lr_schedule: str = "cosine"
+    batch_size: int = 256
     grad_clip: float | None = 1.0
     ema_decay: float = 0.999
     num_knots: int = 1024
-    normalizer: str = "cdf"
+    normalizer: str = "standard"
     state_differences: bool = False
     sample_batch_size: int = 4096
     trace_sampling: bool = True
@@ -88,6 +101,35 @@ class DiffusionConfig:
         for name in ("lr", "batch_size", "sample_batch_size", "trace_min_batch"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"DiffusionConfig.{name} must be > 0, got {getattr(self, name)}")
+
+    @classmethod
+    def paper(cls, **overrides) -> "DiffusionConfig":
+        """The paper's settings (App. "Diffusion Models"), which the defaults depart from.
+
+        Width 16, the CDF normaliser, a constant learning rate of 1e-3, ``P_mean`` -1.2, churn
+        up to ``S_max`` 50 and batches of 1000 windows; every other field as the defaults. The
+        paper fits for 10,000 steps: pass ``fit(steps=10_000)``.
+
+        Args:
+            **overrides: fields to set instead. ``unet`` / ``loss`` / ``sampler`` given as a dict
+                update the paper's sub-config (``paper(unet={"dim": 32})`` keeps its other
+                entries); given as a config object they replace it whole (its own defaults are
+                the new ones: ``UNet1DConfig(dim=32)`` is the paper's, ``HeunSamplerConfig(
+                num_steps=20)`` churns below sigma 5, not 50).
+
+        Returns:
+            The config, validated as any other.
+
+        Raises:
+            TypeError: an unknown field, as :meth:`from_dict`.
+        """
+        sub = {"unet": UNet1DConfig(dim=16), "loss": EDMLossConfig(P_mean=-1.2),
+               "sampler": HeunSamplerConfig(S_max=50.0)}
+        for name, value in overrides.items():
+            if name in sub and isinstance(value, dict):
+                overrides[name] = dataclasses.asdict(sub[name]) | value
+        return cls.from_dict({**sub, "normalizer": "cdf", "lr_schedule": "constant", "lr": 1e-3,
+                              "batch_size": 1000, **overrides})
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

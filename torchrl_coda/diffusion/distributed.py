@@ -242,7 +242,8 @@ def fit_distributed(
         model: a :class:`~torchrl_coda.diffusion.model.TrajectoryDiffusion` on this rank's device.
         data: offline transitions (as for :meth:`TrajectoryDiffusion.fit`); ``None`` reuses the
             model's prepared data.
-        steps: additional Adam steps (default 10 000; when resuming, the steps left).
+        steps: additional Adam steps (default :data:`~torchrl_coda.diffusion.fitting.DEFAULT_FIT_STEPS`,
+            8000; when resuming, the steps left).
         config: seed, number of shards, DDP options.
         condition: for a conditional model, as for :meth:`TrajectoryDiffusion.fit` (called with
             each shard's windows and generator).

@@ -46,7 +46,9 @@ class FitDiverged(RuntimeError):
 
 
 CHECKPOINT_FORMAT = 2  # 2 adds the training generator's state and the fit target (1 still loads)
-DEFAULT_FIT_STEPS = 10_000
+#: steps of ``fit(steps=None)``: the realistic default's fit length (8000 steps of 256 windows with
+#: the cosine decay, ``docs/realism.md``); the paper's is 10,000 (``fit(steps=10_000)``)
+DEFAULT_FIT_STEPS = 8000
 
 
 def fit_local(

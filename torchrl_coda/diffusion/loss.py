@@ -16,13 +16,16 @@ class EDMLossConfig:
     """Training-noise distribution of EDM (paper Table: "Noise distribution (training)").
 
     Attributes:
-        P_mean: mean of ``ln sigma``.
+        P_mean: mean of ``ln sigma``. Default -0.5 = -1.2 + ln 2: EDM's -1.2 is set for data of
+            std 0.5, the default z-scored windows have std ~1, so -0.5 trains at the same noise
+            levels relative to the data (the paper's -1.2:
+            :meth:`~torchrl_coda.diffusion.config.DiffusionConfig.paper`).
         P_std: std of ``ln sigma``.
         sigma_min: lower clip of the training noise.
         sigma_max: upper clip of the training noise.
     """
 
-    P_mean: float = -1.2
+    P_mean: float = -0.5
     P_std: float = 1.2
     sigma_min: float = 0.002
     sigma_max: float = 80.0
@@ -45,7 +48,7 @@ def edm_loss(
     Args:
         denoiser: the preconditioned denoiser.
         x: clean normalised trajectories ``y`` of shape ``[B, C, H]``.
-        config: training-noise distribution (paper defaults when ``None``).
+        config: training-noise distribution (``EDMLossConfig()`` when ``None``).
         cond: optional condition ``[B, Y]``.
         cond_mask: optional ``[B]`` bool, False where the condition is dropped.
         generator: source of the noise levels and of the noise (on any device: the noise is

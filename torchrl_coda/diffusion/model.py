@@ -108,9 +108,19 @@ class TrajectoryDiffusion(torch.nn.Module):
                   **bounds) -> "TrajectoryDiffusion":
         """A model whose layout and normaliser come from offline transitions (flat ``[T]``).
 
+        ``from_data(data)`` builds the default :class:`DiffusionConfig`, the realistic generator of
+        ``docs/realism.md``. Its other half is the data's: where an agent's observation is a known
+        function of the state, pass the map as ``observation_index`` so that observations are
+        derived from the generated state (consistent by construction) instead of generated as
+        channels of their own; this method cannot know an env's map. For MaMuJoCo that is
+        ``observation_index=mamujoco_observation_index(scenario, agent_conf)``
+        (:func:`torchrl_coda.envs.mamujoco_physics.mamujoco_observation_index`; 2HalfCheetah:
+        the defaults), part of the realistic setting the realism checks were passed with.
+
         Args:
             data: transitions ``[T]``, windows ``[B, H]`` or a TorchRL replay buffer.
-            config: the model config.
+            config: the model config (``None``: ``DiffusionConfig()``; the paper's settings:
+                :meth:`DiffusionConfig.paper`).
             keys: field names (default group ``"agent"``, state ``"state"``).
             device: where the model lives (see the class docstring).
             seed: seed of the weight initialisation (``None``: torch's global RNG).
@@ -192,6 +202,12 @@ class TrajectoryDiffusion(torch.nn.Module):
     def num_windows(self) -> int:
         return 0 if self._data is None else int(self._data["starts"].numel())
 
+    @property
+    def fit_target(self) -> int | None:
+        """The step the current (or last) fit runs to, saved in checkpoints (``None`` before any
+        fit): the ``K`` of the cosine schedule, and where ``fit(resume_from=..., steps=None)`` stops."""
+        return self._fit_target
+
     # ------------------------------------------------------------------ training
     def fit(
         self,
@@ -228,8 +244,10 @@ class TrajectoryDiffusion(torch.nn.Module):
         Args:
             data: offline transitions (``[T]`` TensorDict, ``[B, H]`` windows, or a TorchRL
                 replay buffer); ``None`` reuses the data given before.
-            steps: number of *additional* gradient steps (default 10 000; when resuming,
-                default: the steps the checkpointed fit had left).
+            steps: number of *additional* gradient steps (default
+                :data:`~torchrl_coda.diffusion.fitting.DEFAULT_FIT_STEPS`, 8000: the realistic
+                default's; the paper's 10 000; when resuming, default: the steps the
+                checkpointed fit had left).
             condition: for a conditional model (``cond_dim > 0``), maps a batch of raw windows
                 ``[B, H]`` (on the model's device) and the generator to conditions
                 ``[B, cond_dim]``; dropped with probability ``cond_dropout``. Draw its noise on
@@ -398,7 +416,10 @@ class TrajectoryDiffusion(torch.nn.Module):
 
         Raises:
             ValueError: the checkpoint's layout (agents, channels, bounds) or architecture
-                (``horizon``, ``unet``, ``cond_dim``, ``num_knots``) differs from this model's.
+                (:data:`ARCHITECTURE_KEYS`: ``horizon``, ``unet``, ``cond_dim``, ``num_knots``,
+                ``normalizer``, ``state_differences``) differs from this model's; one line naming
+                each differing field with both values, and the remedy
+                (``TrajectoryDiffusion.load(path)``).
         """
         if _layout_dict(state.get("layout")) != self.layout.to_dict():
             raise ValueError(
@@ -408,10 +429,12 @@ class TrajectoryDiffusion(torch.nn.Module):
         ours, theirs = self.config.to_dict(), state.get("config") or {}
         diff = [k for k in ARCHITECTURE_KEYS if k in theirs and _normal(theirs[k]) != _normal(ours[k])]
         if diff:
-            detail = "; ".join(f"{k}: checkpoint {theirs[k]}, model {ours[k]}" for k in diff)
+            detail = "; ".join(_differences({k: theirs[k] for k in diff}, {k: ours[k] for k in diff}))
             raise ValueError(
-                f"checkpoint config differs from this model's in {diff} ({detail}); load it with "
-                "TrajectoryDiffusion.load(path) or build the model with the checkpoint's config"
+                f"checkpoint config differs from this model's in {diff}: {detail}; load it with "
+                "TrajectoryDiffusion.load(path), which builds the model from the checkpoint's own config, "
+                "or build this model with that config (a checkpoint of the paper's settings, the defaults "
+                "before the realistic generator: DiffusionConfig.paper(horizon=...))"
             )
         try:
             self.denoiser.load_state_dict(state["denoiser"])
@@ -433,6 +456,18 @@ def _layout_dict(d):
         return TrajectoryLayout(**d).to_dict()
     except (TypeError, ValueError):
         return d
+
+
+def _differences(theirs: dict, ours: dict, prefix: str = "") -> list[str]:
+    """``"unet.dim (checkpoint 16, model 64)"`` for every leaf where two config dicts differ."""
+    out = []
+    for key in theirs:
+        a, b = theirs[key], ours.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _differences(a, b, f"{prefix}{key}.")
+        elif _normal(a) != _normal(b):
+            out.append(f"{prefix}{key} (checkpoint {a!r}, model {b!r})")
+    return out
 
 
 def _normal(v):

@@ -41,8 +41,13 @@ class HeunSamplerConfig:
     """EDM Algorithm 2 settings.
 
     Defaults: N = 40 steps, sigma in [0.002, 80], rho = 7 (paper); the churn parameters are
-    the SynthER / policy-guided-diffusion defaults (S_churn 80, S_min 0.05, S_max 50,
-    S_noise 1.003). ``S_churn = 0`` gives the deterministic Heun ODE sampler.
+    the SynthER / policy-guided-diffusion defaults (S_churn 80, S_min 0.05, S_noise 1.003)
+    except the churn range's top, ``S_max = 5`` (theirs and :func:`heun_sampler`'s: 50): the
+    high-noise steps, where a window's mode is chosen, stay deterministic (better coverage of
+    rare behaviour) and the low-noise ones are still corrected (the MaMuJoCo realism ablation,
+    ``docs/realism.md``; the paper's 50:
+    :meth:`~torchrl_coda.diffusion.config.DiffusionConfig.paper`). ``S_churn = 0`` gives the
+    deterministic Heun ODE sampler.
     """
 
     num_steps: int = 40
@@ -51,7 +56,7 @@ class HeunSamplerConfig:
     rho: float = 7.0
     S_churn: float = 80.0
     S_min: float = 0.05
-    S_max: float = 50.0
+    S_max: float = 5.0
     S_noise: float = 1.003
 
 

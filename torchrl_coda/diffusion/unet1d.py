@@ -48,14 +48,17 @@ class UNet1DConfig:
     """Architecture of the temporal U-Net.
 
     Attributes:
-        dim: base width ("U-Net embedding": 32 for polynomial games, 16 for MaMuJoCo).
+        dim: base width. Default 64, the MaMuJoCo realism ablation's (``docs/realism.md``): the
+            paper's "U-Net embedding" (32 for polynomial games, 16 for MaMuJoCo,
+            :meth:`~torchrl_coda.diffusion.config.DiffusionConfig.paper`) learns little joint
+            structure over 49 MaMuJoCo channels.
         dim_mults: width multiplier of each resolution level ("U-Net blocks": 2 levels).
         kernel_size: temporal convolution kernel (odd).
         emb_dim: width of the fused noise/position/condition embedding (``None``: ``dim``,
             the paper's "condition embedding dimension").
     """
 
-    dim: int = 16
+    dim: int = 64
     dim_mults: tuple[int, ...] = (1, 2)
     kernel_size: int = 3
     emb_dim: int | None = None

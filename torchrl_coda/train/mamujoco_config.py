@@ -13,7 +13,8 @@ from pathlib import Path
 
 from torchrl_coda.data.datasets import DEFAULT_VAULT
 from torchrl_coda.data.normalization import NORMALIZERS
-from torchrl_coda.diffusion.config import LR_SCHEDULES
+from torchrl_coda.diffusion.config import LR_SCHEDULES, DiffusionConfig
+from torchrl_coda.diffusion.fitting import DEFAULT_FIT_STEPS
 from torchrl_coda.envs.mamujoco import SCENARIOS
 
 __all__ = ["METHODS", "LEARNERS", "SAMPLING_PRECISIONS", "DIFFUSION_OBSERVATIONS", "MaMuJoCoTrainConfig",
@@ -23,6 +24,8 @@ METHODS = ("none", "diffusion", "coda")
 LEARNERS = ("maddpg_bc", "bc")
 SAMPLING_PRECISIONS = ("float32", "bfloat16")  # DiffusionConfig.autocast None / "bfloat16"
 DIFFUSION_OBSERVATIONS = ("derived", "channels")
+#: the library's defaults, which the ``diffusion_*`` and ``sampler_*`` fields read (one place holds them)
+_DIFFUSION = DiffusionConfig()
 
 
 @dataclass
@@ -53,31 +56,34 @@ class MaMuJoCoTrainConfig:
         threads: torch intra-op threads of this run.
         out_dir: root of the run folders (``<out_dir>/<dataset>/<arm>/seed<k>``, :func:`arm_name`).
         diffusion_path: the fitted model (default ``<out_dir>/diffusion/<dataset>.pt``).
-        diffusion_fit_steps: fit steps when the model has to be fitted (the paper's "10,000 training
-            epochs" on a GPU; here the realism ablation's choice, ``docs/realism.md``).
-        diffusion_batch_size: windows per fit step (256 here; paper: 1000).
-        diffusion_lr: Adam learning rate of the fit.
-        diffusion_lr_schedule: ``"cosine"`` (decays to 0 over the fit; the ablation's choice: better
-            coverage of rare behaviour) or ``"constant"`` (the paper's).
-        diffusion_p_mean: EDM's P_mean, the mean of the training ``ln sigma``. EDM's -1.2 is set for
-            data of std 0.5; the z-scored windows have std ~1, and -0.5 = -1.2 + ln 2 trains at the same
-            noise levels relative to the data.
-        diffusion_width: U-Net width. The paper's "U-Net embedding 16" learns little joint structure
-            on 2HalfCheetah (one-step state error 1.47 data std); 64 is the realism ablation's choice.
+        diffusion_fit_steps: fit steps when the model has to be fitted (default
+            :data:`~torchrl_coda.diffusion.fitting.DEFAULT_FIT_STEPS`, 8000, the realism ablation's
+            choice, ``docs/realism.md``; the paper's "10,000 training epochs" on a GPU).
+        diffusion_batch_size: windows per fit step (``DiffusionConfig().batch_size``, 256; paper: 1000).
+        diffusion_lr: Adam learning rate of the fit (``DiffusionConfig().lr``, 1e-3).
+        diffusion_lr_schedule: ``"cosine"`` (``DiffusionConfig``'s default: decays to 0 over the fit;
+            the ablation's choice: better coverage of rare behaviour) or ``"constant"`` (the paper's).
+        diffusion_p_mean: EDM's P_mean, the mean of the training ``ln sigma`` (``EDMLossConfig``'s
+            default, -0.5). EDM's -1.2 is set for data of std 0.5; the z-scored windows have std ~1, and
+            -0.5 = -1.2 + ln 2 trains at the same noise levels relative to the data.
+        diffusion_width: U-Net width (``UNet1DConfig``'s default, 64). The paper's "U-Net embedding 16"
+            learns little joint structure on 2HalfCheetah (one-step state error 1.47 data std); 64 is the
+            realism ablation's choice.
         diffusion_observations: ``"derived"``: generate state, actions and reward, and derive each
             agent's observation from the state by MaMuJoCo's observation map (consistent by
             construction); ``"channels"``: generate observations as channels of their own (the paper's).
-        diffusion_normalizer: ``"standard"`` (per-channel z-score, the ablation's choice) or ``"cdf"``
-            (the paper's CDF + logit normaliser).
+        diffusion_normalizer: ``"standard"`` (``DiffusionConfig``'s default: per-channel z-score, the
+            ablation's choice) or ``"cdf"`` (the paper's CDF + logit normaliser).
         diffusion_held_out_episodes: episodes of the vault left out of the fit (evenly spread): the
             validation loss, the realism reference's held-out windows and its novelty floor.
         diffusion_realism_every: fit steps between validation loss + realism report (``0``: off).
         diffusion_realism_windows: unguided windows of each realism report during the fit.
-        sampler_steps: Heun steps (paper: 40).
+        sampler_steps: Heun steps (``HeunSamplerConfig``'s default; paper: 40).
         sampler_churn_max: S_max of the sampler's churn: stochastic steps only below this noise level
-            (EDM / the paper's samplers: 50). Lower keeps the high-noise steps, where a window's mode is
-            chosen, deterministic (better coverage of rare behaviour), and still corrects the low-noise
-            ones (physics); the realism ablation's choice, ``docs/realism.md``.
+            (``HeunSamplerConfig``'s default, 5; EDM / the paper's samplers: 50). Lower keeps the
+            high-noise steps, where a window's mode is chosen, deterministic (better coverage of rare
+            behaviour), and still corrects the low-noise ones (physics); the realism ablation's choice,
+            ``docs/realism.md``.
         ratio: synthetic fraction α of each batch (paper Algorithm 2's mix ratio).
         refresh_every: updates between generation rounds.
         pool_size: windows generated per round (paper: 1000).
@@ -110,19 +116,19 @@ class MaMuJoCoTrainConfig:
     threads: int = 1
     out_dir: str = "runs/mamujoco"
     diffusion_path: str = ""
-    diffusion_fit_steps: int = 8000
-    diffusion_batch_size: int = 256
-    diffusion_lr: float = 1e-3
-    diffusion_lr_schedule: str = "cosine"
-    diffusion_p_mean: float = -0.5
-    diffusion_width: int = 64
+    diffusion_fit_steps: int = DEFAULT_FIT_STEPS
+    diffusion_batch_size: int = _DIFFUSION.batch_size
+    diffusion_lr: float = _DIFFUSION.lr
+    diffusion_lr_schedule: str = _DIFFUSION.lr_schedule
+    diffusion_p_mean: float = _DIFFUSION.loss.P_mean
+    diffusion_width: int = _DIFFUSION.unet.dim
     diffusion_observations: str = "derived"
-    diffusion_normalizer: str = "standard"
+    diffusion_normalizer: str = _DIFFUSION.normalizer
     diffusion_held_out_episodes: int = 5
     diffusion_realism_every: int = 500
     diffusion_realism_windows: int = 200
-    sampler_steps: int = 40
-    sampler_churn_max: float = 5.0
+    sampler_steps: int = _DIFFUSION.sampler.num_steps
+    sampler_churn_max: float = _DIFFUSION.sampler.S_max
     ratio: float = 0.5
     refresh_every: int = 2000
     pool_size: int = 1000

@@ -98,6 +98,23 @@ def check_fit_spec(path: Path, saved: dict | None, wanted: dict) -> None:
         )
 
 
+def check_partial_fit(path: Path, model: TrajectoryDiffusion, wanted: dict) -> None:
+    """Raise ``ValueError`` naming the fields when the interrupted fit at ``path`` is not a fit of ``wanted``.
+
+    An interrupted fit continues under its checkpoint's own config and fit length, so one started
+    with other settings (e.g. before a default changed) must not be finished and recorded as ``wanted``.
+    """
+    saved = {"diffusion": {k: v for k, v in model.config.to_dict().items() if k not in SAMPLING_ONLY},
+             "observations": "derived" if model.layout.derives_observations else "channels",
+             "fit_steps": model.fit_target}
+    diff = _spec_differences(saved, {k: wanted[k] for k in saved})
+    if diff:
+        raise ValueError(
+            f"the interrupted diffusion fit {path} was started with another configuration: {'; '.join(diff)}. "
+            "Delete it (and its _fit.json) to fit this one, pass another --diffusion-path, or ask for its settings"
+        )
+
+
 #: held-out realism "blew up": a state error this many times the best one so far, and at least
 #: ``DIVERGED_STATE_ERROR`` data std (an unrelated state is about 1.4 std from the next one)
 DIVERGED_FACTOR, DIVERGED_STATE_ERROR = 3.0, 1.0
@@ -197,7 +214,8 @@ def fit_or_load_diffusion(cfg, data=None, progress: bool = True) -> tuple[Trajec
         ``"fitted_now"``.
 
     Raises:
-        ValueError: the model at the path was fitted with another spec (:func:`check_fit_spec`).
+        ValueError: the model at the path was fitted with another spec (:func:`check_fit_spec`), or
+            an interrupted fit there was started with another one (:func:`check_partial_fit`).
     """
     path = cfg.model_path()
     record_path, history_path = path.with_suffix(".json"), path.with_name(path.stem + "_fit.json")
@@ -216,8 +234,9 @@ def fit_or_load_diffusion(cfg, data=None, progress: bool = True) -> tuple[Trajec
     gen = torch.Generator().manual_seed(FIT_SEED)
     history = json.loads(history_path.read_text()) if history_path.exists() and path.exists() else []
     with torch.random.fork_rng(devices=[]):  # the run that fits draws the same batches as the others
-        if path.exists():  # an interrupted fit: continue it
+        if path.exists():  # an interrupted fit: continue it (if it is a fit of this spec)
             model = TrajectoryDiffusion.load(path, device=device)
+            check_partial_fit(path, model, wanted)
         else:
             model = TrajectoryDiffusion.from_data(fit, diffusion_config(cfg), device=device, seed=FIT_SEED,
                                                   observation_index=index)

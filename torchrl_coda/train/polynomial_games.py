@@ -29,7 +29,7 @@ from tqdm.auto import tqdm
 
 from torchrl_coda.data.polynomial import PolynomialDatasetConfig
 from torchrl_coda.envs.polynomial import make_polynomial_dataset
-from torchrl_coda.diffusion import DiffusionConfig, HeunSamplerConfig, PolicyGuidance, TrajectoryDiffusion, UNet1DConfig
+from torchrl_coda.diffusion import DiffusionConfig, PolicyGuidance, TrajectoryDiffusion
 from torchrl_coda.envs import brud_field_multiplication, brud_fixed_point_twin_peaks, make_game
 from torchrl_coda.modules import BiasActor, KnownRewardCritic
 from torchrl_coda.objectives import MADDPGLoss
@@ -123,6 +123,16 @@ class PolynomialExperimentConfig:
             self.num_synthetic, self.sampler_steps, self.tail = 64, 8, 10
 
 
+def diffusion_config(cfg: PolynomialExperimentConfig, cond_dim: int = 0) -> DiffusionConfig:
+    """The diffusion config of the figure's models: the paper's settings (``DiffusionConfig.paper``:
+    the CDF normaliser, a constant rate, ``P_mean`` -1.2, churn up to ``S_max`` 50), H = 1, and the
+    experiment's width, learning rate, batch and Heun steps. Not the library's defaults (tuned on
+    MaMuJoCo's windows): the committed figures were made with these."""
+    return DiffusionConfig.paper(horizon=1, unet={"dim": cfg.diffusion_width}, lr=cfg.diffusion_lr,
+                                 batch_size=cfg.diffusion_batch, sampler={"num_steps": cfg.sampler_steps},
+                                 cond_dim=cond_dim)
+
+
 def fit_models(game, data, cfg: PolynomialExperimentConfig, gen: torch.Generator) -> tuple[dict, dict]:
     """The diffusion models the methods need, each trained on the offline data."""
     need = set()
@@ -143,14 +153,7 @@ def fit_models(game, data, cfg: PolynomialExperimentConfig, gen: torch.Generator
     conditions = {"unconditional": None, "return": window_return, "action": noisy_action}
     models, seconds = {}, {}
     for i, kind in enumerate(sorted(need)):
-        dc = DiffusionConfig(
-            horizon=1,
-            unet=UNet1DConfig(dim=cfg.diffusion_width),
-            lr=cfg.diffusion_lr,
-            batch_size=cfg.diffusion_batch,
-            sampler=HeunSamplerConfig(num_steps=cfg.sampler_steps),
-            cond_dim={"unconditional": 0, "return": 1, "action": 2}[kind],
-        )
+        dc = diffusion_config(cfg, cond_dim={"unconditional": 0, "return": 1, "action": 2}[kind])
         t0 = time.perf_counter()
         # initial weights from their own seed (not the global RNG), one per model kind
         model = TrajectoryDiffusion.from_data(data, dc, device=cfg.device, seed=cfg.seed + 100 * i)
