@@ -42,11 +42,10 @@ BLOCKS = {
 TINY = {
     "README.md": [
         (SHARED_VAULT, "<vault>", 2),
-        ("DiffusionConfig(horizon=21)", TINY_DIFFUSION, 1),
-        ("DiffusionConfig(horizon=21, batch_size=256)", TINY_DIFFUSION, 1),
-        ("model.fit(steps=10_000,", "model.fit(steps=3,", 1),
-        ("model.fit(steps=3000,", "model.fit(steps=3,", 1),
-        ("model.sample(1000,", "model.sample(4,", 1),
+        ("DiffusionConfig(horizon=21)", TINY_DIFFUSION, 2),
+        ("model.fit(steps=8000,", "model.fit(steps=3,", 2),
+        ("model.sample(1000,", "model.sample(4,", 2),
+        ("held_out_split(transitions, episodes=5)", "held_out_split(transitions, episodes=1)", 1),
         ("num_trajectories=1000", "num_trajectories=8", 2),
         ("frames_per_batch=2000, total_frames=20_000", "frames_per_batch=42, total_frames=84", 1),
         ("range(10_000)", "range(2)", 1),
@@ -89,7 +88,10 @@ def python_blocks(text: str) -> list[tuple[int, str]]:
 
 def tiny_vault(path: Path, lengths=(30, 26, 34, 25), seed=0) -> None:
     """2HalfCheetah-shaped vault (uid "Replay"): episodes of ``lengths`` steps, the second terminal,
-    the last unfinished, the others truncated; a fifth of the actions exactly at the bounds."""
+    the last unfinished, the others truncated; a fifth of the actions exactly at the bounds; each
+    agent's observation is its entries of the state (MaMuJoCo's map, which the recipes pass)."""
+    from torchrl_coda.envs.mamujoco_physics import mamujoco_observation_index
+
     rng = np.random.default_rng(seed)
     t, n = sum(lengths), 2
     ends = np.cumsum(lengths) - 1
@@ -97,13 +99,14 @@ def tiny_vault(path: Path, lengths=(30, 26, 34, 25), seed=0) -> None:
     trunc = np.zeros((1, t, n), bool)
     term[0, ends[1]] = True
     trunc[0, [ends[0], ends[2]]] = True
+    state = rng.normal(size=(1, t, 17)).astype(np.float32)
     leaves = {
-        "observations": rng.normal(size=(1, t, n, 12)).astype(np.float32),
+        "observations": state[:, :, np.array(mamujoco_observation_index())],  # [1, t, 2, 12]
         "actions": np.clip(rng.normal(scale=0.8, size=(1, t, n, 3)), -1, 1).astype(np.float32),
         "rewards": np.repeat(rng.normal(size=(1, t, 1)), n, -1).astype(np.float32),
         "terminals": term,
         "truncations": trunc,
-        "infos.state": rng.normal(size=(1, t, 17)).astype(np.float32),
+        "infos.state": state,
     }
     write_vault(path, "Replay", leaves)
 
@@ -111,12 +114,14 @@ def tiny_vault(path: Path, lengths=(30, 26, 34, 25), seed=0) -> None:
 def readme_checkpoint(vault: Path) -> None:
     """``runs/readme/diffusion.pt`` as the README's step 2 writes it, at the tiny sizes."""
     from torchrl_coda import DiffusionConfig, TrajectoryDiffusion
-    from torchrl_coda.data import VaultDataset
+    from torchrl_coda.data import load_vault
     from torchrl_coda.diffusion import HeunSamplerConfig, UNet1DConfig
+    from torchrl_coda.envs.mamujoco_physics import mamujoco_observation_index
+    from torchrl_coda.realism import held_out_split
 
-    data = VaultDataset(str(vault), "Replay", batch_size=32, slice_len=20)
+    fit, _ = held_out_split(load_vault(str(vault), "Replay"), episodes=1)
     config = DiffusionConfig(horizon=21, batch_size=16, unet=UNet1DConfig(dim=8), sampler=HeunSamplerConfig(num_steps=3))
-    model = TrajectoryDiffusion.from_data(data, config, seed=0)
+    model = TrajectoryDiffusion.from_data(fit, config, seed=0, observation_index=mamujoco_observation_index())
     model.fit(steps=3, generator=torch.Generator().manual_seed(0), checkpoint_path="runs/readme/diffusion.pt",
               progress=False)
 
@@ -129,6 +134,11 @@ def check_readme(ns: dict, tmp_path: Path) -> None:
     assert ns["windows"].shape == (32, 20)
     assert ns["flat"].shape[0] == ns["transitions"].shape[0] - 3  # two truncated ends, one unfinished
     assert (tmp_path / "runs" / "readme" / "diffusion.pt").is_file()
+    assert ns["model"].layout.derives_observations and ns["model"].config.normalizer == "standard"
+    # the report ran every section (the tiny vault's random states are no physics: no floor to check here)
+    assert ns["real"].headline()["novelty_ratio"] == pytest.approx(1.0)  # held-out windows against themselves
+    assert ns["report"].physics is not None and ns["report"].consistency["rms"] < 1e-5  # derived observations
+    assert isinstance(ns["report"].failures(), list)
     assert (tmp_path / "runs" / "readme" / "coda" / "scalars" / "coda_refresh_seconds.csv").is_file()  # the logger hook
     assert ns["coda"].num_refreshes >= 1 and ns["coda"].source.last_round["guidance_scale"] is not None
     assert len(ns["returns"]) == 2 and all(np.isfinite(ns["returns"]))
