@@ -72,7 +72,8 @@ CHANGES = {
     "obs_derived_w64_standard": "obs_derived_w64 + z-score normaliser",
     "std_w96": "obs_derived_w64_standard + width 96",
     "std_w128": "obs_derived_w64_standard + width 128",
-    "std_w64_diff": "obs_derived_w64_standard + one-step state differences generated instead of states",
+    "std_w64_diff": "obs_derived_w64_standard + one-step state differences generated instead of states "
+                    "(fitted on an AVX2-only EPYC beside other jobs: its seconds are not comparable)",
     "std_w64_levels3": "obs_derived_w64_standard + a third level (1, 2, 4)",
     "std_w64_8k": "obs_derived_w64_standard + 8000 steps",
     "std_w64_8k_ode": "std_w64_8k sampled without churn",
@@ -104,7 +105,8 @@ def variant_config(name: str) -> tuple[DiffusionConfig, dict]:
         merged[sub] = {**BASE.get(sub, {}), **parent.get(sub, {}), **own.get(sub, {})}
     fit = {k: merged.pop(k) for k in ("fit_steps", "observations")}
     fit["reuse"], fit["model"] = reuse, merged.pop("model", None)
-    return DiffusionConfig.from_dict(merged), fit
+    # every variant is an override of the paper's settings (the base row), not of today's defaults
+    return DiffusionConfig.paper(**merged), fit
 
 
 def main(argv=None) -> None:
@@ -182,6 +184,7 @@ def main(argv=None) -> None:
                                      "headline_mean": mean, "failures": _failures(mean),
                                      "report": report.summary()}
         results["machine"] = {"cpu": _cpu_name(), "threads": 1, "matmul_gflops": _matmul_rate()}
+        results["variants"][name]["machine"] = results["machine"]  # rows may come from different machines
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(results, indent=1))
         print(name, json.dumps({k: round(v, 4) for k, v in mean.items()}), f"fit {fit_seconds:.0f} s", flush=True)
