@@ -199,25 +199,44 @@ def main(argv=None) -> None:
 WIDTH_LINEAGE = ("obs_derived_w64_standard", "std_w96", "std_w128")
 
 
-def width_scaling(results: dict, targets=(0.15, 0.10)) -> dict | None:
-    """A power law ``error = c * seconds^b`` through the width lineage's (fit seconds, state error), and
-    the fit seconds it extrapolates to for each target error (``None`` with fewer than two rows).
+def fit_flops(config: DiffusionConfig, channels: int, steps: int) -> float:
+    """FLOPs of a fit: ``steps`` x one training step's forward and backward of the denoiser on a batch of
+    ``config.batch_size`` windows of ``channels`` x ``config.horizon`` (counted by ``FlopCounterMode``:
+    machine-independent, unlike fit seconds)."""
+    from torch.utils.flop_counter import FlopCounterMode
 
-    An extrapolation from the rows measured, on the machine that measured them: a direction, not a promise.
+    from torchrl_coda.diffusion.unet1d import TemporalUNet1D
+
+    net = TemporalUNet1D(channels, config.horizon, 0, config.unet)
+    x = torch.randn(config.batch_size, channels, config.horizon)
+    with FlopCounterMode(display=False) as counter:
+        net(x, torch.zeros(config.batch_size)).pow(2).mean().backward()
+    return float(counter.get_total_flops()) * steps
+
+
+def width_scaling(results: dict, targets=(0.15, 0.10)) -> dict | None:
+    """A power law ``error = c * FLOPs^b`` through the width lineage's (fit FLOPs, state error), and the
+    fit FLOPs it extrapolates to for each target error (``None`` with fewer than two rows).
+
+    An extrapolation from the rows measured: a direction, not a promise.
     """
     import math
 
     rows = [(n, results["variants"][n]) for n in WIDTH_LINEAGE if n in results["variants"]]
     if len(rows) < 2:
         return None
-    xs = [math.log(v["fit_seconds"]) for _, v in rows]
+    for name, v in rows:
+        if "fit_flops" not in v:
+            config, fit = variant_config(name)
+            v["fit_flops"] = fit_flops(config, 25 if fit["observations"] == "derived" else 49, fit["fit_steps"])
+    xs = [math.log(v["fit_flops"]) for _, v in rows]
     ys = [math.log(v["headline_mean"]["state_error"]) for _, v in rows]
     mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
     b = sum((x - mx) * (y - my) for x, y in zip(xs, ys)) / sum((x - mx) ** 2 for x in xs)
     a = my - b * mx
     return {"rows": [n for n, _ in rows], "exponent": b, "log_coefficient": a,
-            "points": [[v["fit_seconds"], v["headline_mean"]["state_error"], v["config"]["unet"]["dim"]] for _, v in rows],
-            "seconds_for": {f"{t:g}": math.exp((math.log(t) - a) / b) if b < 0 else None for t in targets}}
+            "points": [[v["fit_flops"], v["headline_mean"]["state_error"], v["config"]["unet"]["dim"]] for _, v in rows],
+            "flops_for": {f"{t:g}": math.exp((math.log(t) - a) / b) if b < 0 else None for t in targets}}
 
 
 def naive_predictors(reference) -> dict:
@@ -288,21 +307,41 @@ def plot_ablation(results: dict, path: Path) -> None:
                 continue
             ax.plot(v["fit_seconds"], value, "o")
             ax.annotate(name, (v["fit_seconds"], value), fontsize=7, xytext=(3, 3), textcoords="offset points")
-        scaling = results.get("width_scaling")
-        if key == "state_error" and scaling:  # the width lineage's power law, extrapolated to the new bar
-            import math
-
-            lo = min(p[0] for p in scaling["points"])
-            hi = max([lo * 2] + [s for s in scaling["seconds_for"].values() if s])
-            xs = [lo * (hi / lo) ** (i / 50) for i in range(51)]
-            ax.plot(xs, [math.exp(scaling["log_coefficient"]) * x ** scaling["exponent"] for x in xs], "k--", lw=1,
-                    label=f"width lineage: error ∝ seconds^{scaling['exponent']:.2f}")
+        if key == "state_error":
             ax.axhline(0.10, color="red", ls=":", lw=1, label="new bar 0.10")
         ax.axhline(limit, color="grey", ls=":", lw=1, label=f"old bar {limit}" if key == "state_error" else f"threshold {limit}")
         ax.set(xlabel="fit seconds (1 thread)", ylabel=label, yscale="log", title=label)
         ax.legend(fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    scaling = results.get("width_scaling")
+    if scaling:
+        plot_compute_curve(scaling, path.with_name(path.stem + "_compute.png"))
+
+
+def plot_compute_curve(scaling: dict, path: Path) -> None:
+    """The width lineage's state error against fit FLOPs, with its power law extrapolated to the new bar."""
+    import math
+
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    for flops, err, width in scaling["points"]:
+        ax.plot(flops, err, "o", color="C0")
+        ax.annotate(f"width {width}", (flops, err), fontsize=8, xytext=(4, 4), textcoords="offset points")
+    lo = min(p[0] for p in scaling["points"])
+    hi = max([lo * 2] + [f for f in scaling["flops_for"].values() if f])
+    xs = [lo * (hi / lo) ** (i / 50) for i in range(51)]
+    ax.plot(xs, [math.exp(scaling["log_coefficient"]) * x ** scaling["exponent"] for x in xs], "k--", lw=1,
+            label=f"power law through the points: error ∝ FLOPs^{scaling['exponent']:.2f}")
+    for target, color in (("0.15", "orange"), ("0.1", "red")):
+        ax.axhline(float(target), color=color, ls=":", lw=1, label=f"{target} std")
+    ax.set(xscale="log", yscale="log", xlabel="fit FLOPs (4000 steps x 256 windows, forward + backward)",
+           ylabel="one-step state error (data std)", title="Replay: error against fit compute (width lineage)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
