@@ -13,7 +13,7 @@ case            agent_conf    N    O    A    S   C = S + N*O + N*A + 2
 (the table is what this install gives; the JSON records what the run read). For each case:
 
 * ``unguided`` - ``TrajectoryDiffusion.sample_channels(n)``: ``n`` trajectories of H = 21 steps
-  (``diffusion_config`` of ``torchrl_coda/train/mamujoco.py``: width-16 U-Net, 2 levels, 40 Heun
+  (``diffusion_config`` of ``torchrl_coda/train/mamujoco/run.py``: width-16 U-Net, 2 levels, 40 Heun
   steps = 79 network calls), in one sampler batch;
 * ``guided``   - the same with ``PolicyGuidance(GRUActor, scale=0.6)`` (the paper's actor, one
   network shared by the agents: Linear 64 -> GRU 64 -> Linear -> tanh; 39 guided steps);

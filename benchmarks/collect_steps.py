@@ -3,13 +3,13 @@
     OMP_NUM_THREADS=1 python benchmarks/collect_steps.py --out benchmarks/results/collect_steps.json
     python benchmarks/collect_steps.py --quick --out /tmp/collect_steps.json      # smoke test
 
-One training step is what ``torchrl_coda.train.collect`` does after its random phase, per env step:
+One training step is what ``torchrl_coda.train.dataset_generator.collect`` does after its random phase, per env step:
 the ``Collector`` steps the env with the MATD3 actors plus exploration noise (batches of 50 steps),
 the batch goes to the replay buffer, and one MATD3 update (batch 256, width 128) runs per env step.
 Two learners run the same loop, in the same process, one torch thread, on today's env (its
 wrapper builds each step's output one tensor per field, ``torchrl_coda.envs.mamujoco``):
 
-* ``current``  - :class:`torchrl_coda.train.behaviour.MATD3` (agents and critics batched, tensor update,
+* ``current``  - :class:`torchrl_coda.train.dataset_generator.behaviour.MATD3` (agents and critics batched, tensor update,
   fused Adam stepped through its functional form, ``Q_1`` alone in the actor loss, actors and exploration
   noise in one policy module);
 * ``baseline`` - the MATD3 of commit ``--baseline`` (default e011078: TorchRL's ``TD3Loss`` over a
@@ -46,10 +46,10 @@ from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_coda.data.keys import GROUP
 from torchrl_coda.envs.mamujoco import SCENARIOS
-from torchrl_coda.train.behaviour import MATD3, MATD3Config
-from torchrl_coda.train.collect import train_on_buffer
-from torchrl_coda.train.collect_config import CollectConfig
-from torchrl_coda.train.collect_env import DROP, make_env
+from torchrl_coda.train.dataset_generator.behaviour import MATD3, MATD3Config
+from torchrl_coda.train.dataset_generator.collect import train_on_buffer
+from torchrl_coda.train.dataset_generator.config import CollectConfig
+from torchrl_coda.train.dataset_generator.env import DROP, make_env
 
 REPO = Path(__file__).resolve().parents[1]
 TARGETS = {"4ant": 150.0, "2halfcheetah": 250.0}
@@ -57,8 +57,9 @@ MATMUL = 512
 
 
 def baseline_class(commit: str):
-    """The ``MATD3`` class of ``torchrl_coda/train/behaviour.py`` at ``commit`` (``None`` without git)."""
-    for path in ("torchrl_coda/train/behaviour.py", "torchrl_coda/data/behaviour.py"):
+    """The ``MATD3`` class of ``torchrl_coda/train/dataset_generator/behaviour.py`` at ``commit`` (``None`` without git)."""
+    for path in ("torchrl_coda/train/dataset_generator/behaviour.py", "torchrl_coda/train/behaviour.py",
+                 "torchrl_coda/data/behaviour.py"):
         try:
             src = subprocess.run(["git", "show", f"{commit}:{path}"], cwd=REPO, capture_output=True, text=True,
                                  check=True).stdout

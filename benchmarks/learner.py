@@ -1,6 +1,6 @@
 """Updates/s of the MaMuJoCo MADDPG+BC learner against its FLOP floor, and with CODA.
 
-One *update* is what ``torchrl_coda/train/mamujoco.py`` (``_Run.update``) does: ``rb.sample()`` from a
+One *update* is what ``torchrl_coda/train/mamujoco/run.py`` (``_Run.update``) does: ``rb.sample()`` from a
 TorchRL ``TensorDictReplayBuffer`` (``SliceSampler``, windows of 20 steps), ``loss(batch)``, one backward
 of ``loss_actor + loss_qvalue``, Adam steps for actor and critics (lr 3e-4), ``SoftUpdate.step()``
 (τ 0.005). Data: random 2HalfCheetah-shaped transitions (state 17, 2 agents x obs 12, action 3;
@@ -141,7 +141,7 @@ class Learner:
 
 
 def make_new(seed: int = 0) -> Learner:
-    """Today's learner, built as ``torchrl_coda/train/mamujoco.py`` builds it."""
+    """Today's learner, built as ``torchrl_coda/train/mamujoco/run.py`` builds it."""
     torch.manual_seed(seed)
     actor = GRUActor(GRUActorConfig(N, O, A))
     loss = MADDPGBCLoss(actor, TwinCritic(TwinCriticConfig(S, N, A)), MADDPGBCConfig(tau=TAU))

@@ -25,8 +25,8 @@ from pathlib import Path
 import torch
 
 from torchrl_coda.realism.physics import PhysicsRealism
-from torchrl_coda.train.mamujoco_config import MaMuJoCoTrainConfig
-from torchrl_coda.train.mamujoco_diffusion import fit_or_load_diffusion, realism_judge
+from torchrl_coda.train.mamujoco.config import MaMuJoCoTrainConfig
+from torchrl_coda.train.mamujoco.diffusion import fit_or_load_diffusion, realism_judge
 
 REPO = Path(__file__).resolve().parents[1]
 

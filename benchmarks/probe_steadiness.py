@@ -26,8 +26,8 @@ from torchrl_coda import PolicyGuidance
 from torchrl_coda.modules.behaviour_actors import load_behaviour_actors
 from torchrl_coda.realism.physics import PhysicsRealism
 from torchrl_coda.replay.adaptive_scale import calibrated
-from torchrl_coda.train.mamujoco_config import MaMuJoCoTrainConfig
-from torchrl_coda.train.mamujoco_diffusion import fit_or_load_diffusion, realism_judge, unguided_state_error
+from torchrl_coda.train.mamujoco.config import MaMuJoCoTrainConfig
+from torchrl_coda.train.mamujoco.diffusion import fit_or_load_diffusion, realism_judge, unguided_state_error
 
 REPO = Path(__file__).resolve().parents[1]
 

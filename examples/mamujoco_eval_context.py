@@ -8,7 +8,7 @@ evaluation episodes (same seed, same count as its evaluations, unless ``--episod
 
 * ``carried``: the actor as the run evaluates it (hidden state carried through the episode by the
   primer);
-* ``context k``: :class:`torchrl_coda.train.diagnostics.ContextLimitedPolicy`, the GRU run from a
+* ``context k``: :class:`torchrl_coda.train.mamujoco.diagnostics.ContextLimitedPolicy`, the GRU run from a
   zero state over the last ``k`` steps only (``k = 20``: exactly a training window; ``k = 1``: no memory).
 
 Writes ``<run>/eval_context.json`` (every episode's return, its mean forward speed and torso height)
@@ -28,7 +28,7 @@ from torchrl.modules import set_recurrent_mode
 
 from torchrl_coda.checkpoint import atomic_write_json, load_checkpoint
 from torchrl_coda.cli import ArgumentParser, user_errors
-from torchrl_coda.train.diagnostics import ContextLimitedPolicy, rollout_returns
+from torchrl_coda.train.mamujoco.diagnostics import ContextLimitedPolicy, rollout_returns
 from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig, _Run, make_env
 
 

@@ -24,9 +24,9 @@ from pathlib import Path
 
 from torchrl_coda.checkpoint import atomic_write_json
 from torchrl_coda.cli import ArgumentParser, user_errors
-from torchrl_coda.train.summary import arm_of, collect_runs, summarise
-from torchrl_coda.train.summary_plots import plot_bars, plot_critic, plot_curves
-from torchrl_coda.train.summary_tables import markdown_table, paired_table, realism_table, results_page
+from torchrl_coda.train.mamujoco.summary import arm_of, collect_runs, summarise
+from torchrl_coda.train.mamujoco.summary_plots import plot_bars, plot_critic, plot_curves
+from torchrl_coda.train.mamujoco.summary_tables import markdown_table, paired_table, realism_table, results_page
 
 FIGURES = ("bars.png", "curves.png", "critic.png")
 

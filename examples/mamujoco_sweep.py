@@ -30,8 +30,8 @@ import sys
 
 from torchrl_coda.cli import ArgumentParser, check_vault, name_the_flag, show_default, user_errors
 from torchrl_coda.train.mamujoco import LEARNERS, METHODS, MaMuJoCoTrainConfig
-from torchrl_coda.train.sweep import LAUNCHERS, check_launcher, grid_commands, grid_configs, run_grid
-from torchrl_coda.train.sweep_ray import import_ray
+from torchrl_coda.train.mamujoco.sweep import LAUNCHERS, check_launcher, grid_commands, grid_configs, run_grid
+from torchrl_coda.train.mamujoco.sweep_ray import import_ray
 
 
 EPILOG = """\

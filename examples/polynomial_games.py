@@ -25,7 +25,7 @@ log-likelihood per action entry under the current policy has fallen by that many
 baselines the script prints the analytic BRUD point of their training data (DESIGN §7) beside
 what the run reached.
 
-The experiment itself is library code (``torchrl_coda.train.polynomial_games``: ``run_game(game,
+The experiment itself is library code (``torchrl_coda.train.polynomial.games``: ``run_game(game,
 cfg, data=...)`` takes your own dataset); this script adds the plots, the table and the JSON.
 
     python examples/polynomial_games.py --out outputs/polynomial_games        # full figure run
@@ -45,8 +45,8 @@ import torch
 from torchrl_coda.checkpoint import atomic_write_json
 from torchrl_coda.cli import config_from_args, user_errors
 from torchrl_coda.envs import make_game
-from torchrl_coda.train.summary import mean_se
-from torchrl_coda.train.polynomial_games import (  # noqa: F401 - re-exported for tests and benchmarks
+from torchrl_coda.train.mamujoco.summary import mean_se
+from torchrl_coda.train.polynomial.games import (  # noqa: F401 - re-exported for tests and benchmarks
     METHODS,
     PolynomialExperimentConfig,
     brud_point,

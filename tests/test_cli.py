@@ -1,6 +1,6 @@
 """The command lines explain themselves and end user mistakes in one line (torchrl_coda/cli.py).
 
-* every flag of every ``examples/*.py`` script and of ``python -m torchrl_coda.train.collect`` has a
+* every flag of every ``examples/*.py`` script and of ``python -m torchrl_coda.train.dataset_generator.collect`` has a
   description and shows its default in ``--help`` (the parsers are captured in-process and their
   ``_actions`` inspected);
 * the config dataclasses document every field (``Args:`` block or ``field(metadata={"help": ...})``);
@@ -41,7 +41,7 @@ from torchrl_coda.data.vault_format import VaultNotFoundError
 
 REPO = Path(__file__).resolve().parents[1]
 EXAMPLES = sorted((REPO / "examples").glob("*.py"))
-MODULES = ["torchrl_coda.train.collect"]  # module command lines (python -m ...)
+MODULES = ["torchrl_coda.train.dataset_generator.collect"]  # module command lines (python -m ...)
 #: switches (no value) whose "default" would say nothing: allowed without "(default: ...)"
 SWITCHES = {"--help", "--print-only", "--quick", "--no-coda", "--no-resume", "--no-progress"}
 DEFAULT = re.compile(r"\(default: [^)]+\)")
@@ -115,9 +115,9 @@ def _load(name: str):
 #: every config dataclass a command line is built from: (module or examples/<script>, class)
 CONFIGS = [
     ("torchrl_coda.train.mamujoco", "MaMuJoCoTrainConfig"),
-    ("torchrl_coda.train.collect", "CollectConfig"),
-    ("torchrl_coda.train.behaviour", "MATD3Config"),
-    ("torchrl_coda.train.polynomial_games", "PolynomialExperimentConfig"),
+    ("torchrl_coda.train.dataset_generator.collect", "CollectConfig"),
+    ("torchrl_coda.train.dataset_generator.behaviour", "MATD3Config"),
+    ("torchrl_coda.train.polynomial.games", "PolynomialExperimentConfig"),
     ("torchrl_coda.data.datasets", "VaultDatasetConfig"),
     ("examples/mamujoco_realism.py", "RealismConfig"),
     ("examples/mamujoco_steering.py", "Config"),

@@ -10,8 +10,8 @@ import torch
 pytest.importorskip("gymnasium_robotics")
 pytest.importorskip("tensorstore")
 
-from torchrl_coda.train.behaviour import MATD3Config  # noqa: E402
-from torchrl_coda.train.collect import DATASETS, CollectConfig, collect, main  # noqa: E402
+from torchrl_coda.train.dataset_generator.behaviour import MATD3Config  # noqa: E402
+from torchrl_coda.train.dataset_generator.collect import DATASETS, CollectConfig, collect, main  # noqa: E402
 from torchrl_coda.data.vault import episode_returns, load_vault, read_vault  # noqa: E402
 
 torch.set_num_threads(1)
@@ -140,7 +140,7 @@ def test_cli_other_seed_differs(run_a, tmp_path):
 
 
 def test_snapshot_selection_rule():
-    from torchrl_coda.train.collect import select_snapshots
+    from torchrl_coda.train.dataset_generator.collect import select_snapshots
 
     snaps = [{"step": s, "eval_return": r} for s, r in
              [(0, 0.0), (10, -50.0), (20, 120.0), (30, 330.0), (40, 1000.0), (50, 700.0)]]
@@ -156,7 +156,7 @@ def test_snapshot_selection_rule():
 
 
 def test_replay_selection_every_kth_or_an_exact_count():
-    from torchrl_coda.train.collect_datasets import replay_episodes
+    from torchrl_coda.train.dataset_generator.record import replay_episodes
 
     def cfg(**kw):
         return CollectConfig(out="unused", frames_per_batch=10, total_steps=50, eval_every=10, checkpoint_every=10, **kw)

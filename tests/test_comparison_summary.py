@@ -5,9 +5,9 @@ import math
 
 import pytest
 
-from torchrl_coda.train.paired import paired_difference, t_cdf, t_quantile
-from torchrl_coda.train.summary import arm_label, collect_runs, summarise
-from torchrl_coda.train.summary_tables import paired_table, realism_table
+from torchrl_coda.train.mamujoco.paired import paired_difference, t_cdf, t_quantile
+from torchrl_coda.train.mamujoco.summary import arm_label, collect_runs, summarise
+from torchrl_coda.train.mamujoco.summary_tables import paired_table, realism_table
 
 
 @pytest.mark.parametrize("p,df,ref", [(0.975, 1, 12.7062), (0.975, 2, 4.3027), (0.975, 4, 2.7764),

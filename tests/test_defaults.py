@@ -81,7 +81,7 @@ def test_the_paper_preset_keeps_the_old_defaults():
 def test_the_polynomial_games_keep_their_settings_and_numbers():
     from torchrl_coda.data import PolynomialDatasetConfig
     from torchrl_coda.envs import make_game, make_polynomial_dataset
-    from torchrl_coda.train.polynomial_games import PolynomialExperimentConfig, diffusion_config, fit_models, run_game
+    from torchrl_coda.train.polynomial.games import PolynomialExperimentConfig, diffusion_config, fit_models, run_game
 
     quick = PolynomialExperimentConfig(quick=True, methods=("unconditional",), workers=1, out="")
     assert normal(diffusion_config(quick).to_dict()) == POLYNOMIAL_CONFIG
@@ -126,7 +126,7 @@ def test_an_old_default_checkpoint_is_refused_by_a_default_model(tmp_path):
 
 def test_an_interrupted_mamujoco_fit_of_another_spec_is_refused(tmp_path):
     from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig, diffusion_config
-    from torchrl_coda.train.mamujoco_diffusion import check_partial_fit, fit_spec
+    from torchrl_coda.train.mamujoco.diffusion import check_partial_fit, fit_spec
 
     def run(**kw):
         return MaMuJoCoTrainConfig(**{**dict(seq_len=3, diffusion_width=8, diffusion_batch_size=8, diffusion_fit_steps=2,

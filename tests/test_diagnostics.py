@@ -10,7 +10,7 @@ from torchrl.modules import set_recurrent_mode  # noqa: E402
 
 from torchrl_coda.envs.mamujoco import make_mamujoco_env  # noqa: E402
 from torchrl_coda.modules import GRUActor, GRUActorConfig  # noqa: E402
-from torchrl_coda.train.diagnostics import ContextLimitedPolicy, rollout_returns  # noqa: E402
+from torchrl_coda.train.mamujoco.diagnostics import ContextLimitedPolicy, rollout_returns  # noqa: E402
 
 torch.set_num_threads(1)
 STEPS = 12

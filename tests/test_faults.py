@@ -179,7 +179,7 @@ def test_learner_rebuilds_a_truncated_summary_from_its_checkpoint(tiny_vault, tm
 
 
 def test_interrupted_diffusion_fit_falls_back_to_the_previous_checkpoint(tiny_vault, tmp_path):
-    from torchrl_coda.train.mamujoco_diffusion import fit_or_load_diffusion
+    from torchrl_coda.train.mamujoco.diffusion import fit_or_load_diffusion
 
     cfg = tiny_train_config(tiny_vault, tmp_path, method="diffusion", diffusion_held_out_episodes=0)
     model, info = fit_or_load_diffusion(cfg, progress=False)
@@ -213,8 +213,8 @@ def test_generator_resumes_from_the_previous_checkpoint(tmp_path):
     """(That a resumed run writes the data of an uninterrupted one is ``test_collect.py``'s.)"""
     pytest.importorskip("gymnasium_robotics")
     pytest.importorskip("tensorstore")
-    from torchrl_coda.train.behaviour import MATD3Config
-    from torchrl_coda.train.collect import CollectConfig, collect
+    from torchrl_coda.train.dataset_generator.behaviour import MATD3Config
+    from torchrl_coda.train.dataset_generator.collect import CollectConfig, collect
 
     def cfg(out, **kw):
         return CollectConfig(out=str(out), max_steps=20, total_steps=120, random_steps=20, frames_per_batch=20,

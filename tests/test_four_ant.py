@@ -1,6 +1,6 @@
 """4Ant end to end on a small vault generated in the test by the dataset generator itself.
 
-``python -m torchrl_coda.train.collect --scenario Ant --agent-conf 4x2`` at smoke size (240 training
+``python -m torchrl_coda.train.dataset_generator.collect --scenario Ant --agent-conf 4x2`` at smoke size (240 training
 steps of width-16 MATD3, episodes of at most 40 steps), with Ant's healthy torso height narrowed to
 [0.5, 1] so that some episodes end early (``terminated``) and others at the time limit: the four
 vaults and cards, windows that never cross an episode end, the diffusion fit and sampling at Ant's
@@ -21,9 +21,9 @@ pytest.importorskip("tensorstore")
 
 from torchrl_coda.data.datasets import VaultDataset  # noqa: E402
 from torchrl_coda.data.vault import EPISODE, episode_returns, load_vault  # noqa: E402
-from torchrl_coda.train import collect_env  # noqa: E402
-from torchrl_coda.train.behaviour import MATD3Config  # noqa: E402
-from torchrl_coda.train.collect import DATASETS, CollectConfig, collect  # noqa: E402
+from torchrl_coda.train.dataset_generator import env as collect_env  # noqa: E402
+from torchrl_coda.train.dataset_generator.behaviour import MATD3Config  # noqa: E402
+from torchrl_coda.train.dataset_generator.collect import DATASETS, CollectConfig, collect  # noqa: E402
 from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig, train_mamujoco  # noqa: E402
 
 torch.set_num_threads(1)

@@ -3,7 +3,8 @@
 Every ``import`` counts, at module level, inside functions and under ``TYPE_CHECKING`` alike: a
 cycle hidden in function scope is still a cycle for the reader. Packages may import only the
 floors below them (:data:`ALLOWED`); the deprecated shims kept for one release are the only
-exceptions, listed in :data:`SHIMS`.
+exceptions, listed in :data:`SHIMS`, and no module imports a shim. Inside the top floor, ``train``,
+each job has its room (:data:`TRAIN_ROOMS`), and the rooms do not import one another.
 """
 
 import ast
@@ -31,9 +32,34 @@ ALLOWED = {
 }
 # deprecated re-exports of moved code (one release): (importing module, imported module)
 SHIMS = {
-    ("torchrl_coda.data.collect", "torchrl_coda.train.collect"),
-    ("torchrl_coda.data.behaviour", "torchrl_coda.train.behaviour"),
+    ("torchrl_coda.data.collect", "torchrl_coda.train.dataset_generator.collect"),
+    ("torchrl_coda.data.behaviour", "torchrl_coda.train.dataset_generator.behaviour"),
     ("torchrl_coda.data", "torchrl_coda.envs.polynomial"),  # make_polynomial_dataset, lazily
+    # the train package's flat modules, moved into one sub-package per job
+    ("torchrl_coda.train.collect", "torchrl_coda.train.dataset_generator.collect"),
+    ("torchrl_coda.train.collect_config", "torchrl_coda.train.dataset_generator.config"),
+    ("torchrl_coda.train.collect_env", "torchrl_coda.train.dataset_generator.env"),
+    ("torchrl_coda.train.collect_datasets", "torchrl_coda.train.dataset_generator.record"),
+    ("torchrl_coda.train.behaviour", "torchrl_coda.train.dataset_generator.behaviour"),
+    ("torchrl_coda.train.mamujoco_config", "torchrl_coda.train.mamujoco.config"),
+    ("torchrl_coda.train.mamujoco_diffusion", "torchrl_coda.train.mamujoco.diffusion"),
+    ("torchrl_coda.train.mamujoco_env", "torchrl_coda.train.mamujoco.env"),
+    ("torchrl_coda.train.sweep", "torchrl_coda.train.mamujoco.sweep"),
+    ("torchrl_coda.train.sweep_ray", "torchrl_coda.train.mamujoco.sweep_ray"),
+    ("torchrl_coda.train.summary", "torchrl_coda.train.mamujoco.summary"),
+    ("torchrl_coda.train.summary_plots", "torchrl_coda.train.mamujoco.summary_plots"),
+    ("torchrl_coda.train.summary_tables", "torchrl_coda.train.mamujoco.summary_tables"),
+    ("torchrl_coda.train.paired", "torchrl_coda.train.mamujoco.paired"),
+    ("torchrl_coda.train.diagnostics", "torchrl_coda.train.mamujoco.diagnostics"),
+    ("torchrl_coda.train.polynomial_games", "torchrl_coda.train.polynomial.games"),
+}
+# the modules that are nothing but a deprecated re-export (``torchrl_coda.data`` is a real package)
+SHIM_MODULES = {m for m, _ in SHIMS} - {"torchrl_coda.data"}
+# the train package's rooms, one per job, and the rooms each may import (besides itself)
+TRAIN_ROOMS = {
+    "dataset_generator": set(),  # the MATD3 dataset generator
+    "mamujoco": set(),  # the MaMuJoCo experiment
+    "polynomial": set(),  # the polynomial-game experiment
 }
 
 
@@ -134,4 +160,28 @@ def test_data_imports_no_env_training_or_replay_code_beyond_the_shims():
     graph = import_graph()
     reaching = sorted((m, t) for m, ts in graph.items() if floor(m) == "data" for t in ts
                       if floor(t) in ("envs", "train", "replay", "collectors"))
-    assert set(reaching) == SHIMS  # and each shim still exists (remove it from SHIMS when it goes)
+    assert set(reaching) == {(m, t) for m, t in SHIMS if floor(m) == "data"}
+
+
+def test_every_shim_exists_and_nothing_imports_one():
+    graph = import_graph()
+    assert [s for s in sorted(SHIMS) if s[1] not in graph.get(s[0], ())] == []  # remove it from SHIMS when it goes
+    importing = sorted((m, t) for m, ts in graph.items() for t in ts if t in SHIM_MODULES)
+    assert importing == []
+
+
+def room(module: str) -> str | None:
+    """The train sub-package (room) of ``module``, ``None`` outside them."""
+    parts = module.split(".")
+    return parts[2] if len(parts) > 2 and parts[1] == "train" and parts[2] in TRAIN_ROOMS else None
+
+
+def test_the_train_package_is_one_room_per_job():
+    graph = import_graph()
+    flat = sorted(m for m in graph if floor(m) == "train" and room(m) is None
+                  and m not in SHIM_MODULES and m != "torchrl_coda.train")
+    assert flat == []  # new training code goes into a room (or a new one, added to TRAIN_ROOMS)
+    assert {room(m) for m in graph} >= set(TRAIN_ROOMS)
+    wrong = sorted((m, t) for m, ts in graph.items() for t in ts
+                   if room(m) and room(t) and room(t) != room(m) and room(t) not in TRAIN_ROOMS[room(m)])
+    assert wrong == []  # e.g. the dataset generator and the polynomial game never import the MaMuJoCo experiment

@@ -18,9 +18,9 @@ from torchrl_coda.data.vault import transitions_to_leaves, write_vault  # noqa: 
 from torchrl_coda import TrajectoryDiffusion  # noqa: E402
 from torchrl_coda.envs import make_mamujoco_env  # noqa: E402
 from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig, run_dir, train_mamujoco  # noqa: E402
-from torchrl_coda.train.summary import collect_runs, mean_se, summarise  # noqa: E402
-from torchrl_coda.train.summary_tables import markdown_table  # noqa: E402
-from torchrl_coda.train.sweep import grid_commands, grid_configs, run_status  # noqa: E402
+from torchrl_coda.train.mamujoco.summary import collect_runs, mean_se, summarise  # noqa: E402
+from torchrl_coda.train.mamujoco.summary_tables import markdown_table  # noqa: E402
+from torchrl_coda.train.mamujoco.sweep import grid_commands, grid_configs, run_status  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -120,7 +120,7 @@ def test_bad_inputs_name_the_field(tiny_vault, tmp_path):
 
 
 def test_sweep_skips_finished_and_resumes_interrupted(tiny_vault, tmp_path):
-    from torchrl_coda.train.sweep import run_grid
+    from torchrl_coda.train.mamujoco.sweep import run_grid
 
     configs = grid_configs(["Tiny"], ["none"], [0, 1], ["maddpg_bc", "bc"], **{
         k: v for k, v in tiny(tiny_vault, tmp_path).__dict__.items() if k not in ("dataset", "method", "seed", "learner")})
@@ -233,7 +233,7 @@ def test_failed_episodes_counted_against_the_dataset_mean(tmp_path):
 def test_discounted_return_to_go_reference_values():
     import torch
 
-    from torchrl_coda.train.summary import discounted_return_to_go
+    from torchrl_coda.train.mamujoco.summary import discounted_return_to_go
 
     reward = torch.tensor([1.0, 1.0, 1.0, 2.0, 2.0])
     episode = torch.tensor([0, 0, 0, 1, 1])

@@ -10,7 +10,7 @@ from torchrl.data import Bounded
 
 from torchrl_coda.modules import AgentMLP
 from torchrl_coda.modules.behaviour_actors import _mlp_from_state_dict
-from torchrl_coda.train.behaviour import MATD3, TEAM_REWARD, MATD3Config, adam_step
+from torchrl_coda.train.dataset_generator.behaviour import MATD3, TEAM_REWARD, MATD3Config, adam_step
 
 N, O, A, S, B = 4, 7, 2, 11, 16
 

@@ -112,7 +112,7 @@ def test_library_run_game_takes_a_users_dataset():
     from torchrl_coda.data import PolynomialDatasetConfig
     from torchrl_coda.envs import make_polynomial_dataset
     from torchrl_coda.envs import make_game
-    from torchrl_coda.train.polynomial_games import PolynomialExperimentConfig, run_game
+    from torchrl_coda.train.polynomial.games import PolynomialExperimentConfig, run_game
 
     game = make_game("twin_peaks")
     data = make_polynomial_dataset(game, PolynomialDatasetConfig(behaviour="uniform", size=500),

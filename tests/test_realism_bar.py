@@ -16,7 +16,7 @@ from torchrl_coda.envs import make_mamujoco_env  # noqa: E402
 from torchrl_coda.envs.mamujoco_physics import MuJoCoSimulator, mamujoco_observation_index  # noqa: E402
 from torchrl_coda.realism import RealismReference, RealismThresholds, held_out_split, realism_report  # noqa: E402
 from torchrl_coda.realism.report import threshold_failures  # noqa: E402
-from torchrl_coda.train.mamujoco_diffusion import diverged  # noqa: E402
+from torchrl_coda.train.mamujoco.diffusion import diverged  # noqa: E402
 
 H = 8
 

@@ -1,4 +1,4 @@
-"""The sweep's Ray launcher (``--launcher ray``, torchrl_coda/train/sweep_ray.py) on a local Ray of 2 CPUs.
+"""The sweep's Ray launcher (``--launcher ray``, torchrl_coda/train/mamujoco/sweep_ray.py) on a local Ray of 2 CPUs.
 
 * two tiny runs (one with a diffusion fit first) finish through ``--launcher ray``, and running the
   same command again skips them;
@@ -28,8 +28,8 @@ pytest.importorskip("tensorstore")
 from torchrl_coda.data.vault import transitions_to_leaves, write_vault  # noqa: E402
 from torchrl_coda.envs import make_mamujoco_env  # noqa: E402
 from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig, run_dir  # noqa: E402
-from torchrl_coda.train.sweep import grid_configs, run_grid, run_status  # noqa: E402
-from torchrl_coda.train.sweep_ray import check_address, connect  # noqa: E402
+from torchrl_coda.train.mamujoco.sweep import grid_configs, run_grid, run_status  # noqa: E402
+from torchrl_coda.train.mamujoco.sweep_ray import check_address, connect  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SWEEP = REPO / "examples" / "mamujoco_sweep.py"
@@ -143,7 +143,7 @@ def test_ray_absent_names_the_extra(tiny_vault, tmp_path, monkeypatch, capsys):
     err = capsys.readouterr().err
     assert info.value.code == 2 and "torchrl_coda[ray]" in err and len(err.strip().splitlines()) == 1
     # the package and the local launcher import without Ray
-    code = "import sys; sys.modules['ray'] = None; import torchrl_coda.train.sweep, torchrl_coda.train.sweep_ray"
+    code = "import sys; sys.modules['ray'] = None; import torchrl_coda.train.mamujoco.sweep, torchrl_coda.train.mamujoco.sweep_ray"
     subprocess.run([sys.executable, "-c", code], check=True)
 
 

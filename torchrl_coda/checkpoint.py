@@ -2,7 +2,7 @@
 and signals deferred to a safe point.
 
 Used by :class:`~torchrl_coda.diffusion.model.TrajectoryDiffusion`, its fit, the MaMuJoCo learner
-(:mod:`torchrl_coda.train.mamujoco`) and the dataset generator (:mod:`torchrl_coda.train.collect`) so
+(:mod:`torchrl_coda.train.mamujoco`) and the dataset generator (:mod:`torchrl_coda.train.dataset_generator.collect`) so
 that an interrupted run never leaves a half-written file, and a latest checkpoint damaged later (a copy
 cut short, a full disk elsewhere) costs the steps since the previous one, not the run:
 

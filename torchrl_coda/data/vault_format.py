@@ -55,7 +55,7 @@ INDEX_KEY = "vault_index"
 COMPRESSION_DEFAULT = {"id": "gzip", "level": 5}
 #: how to get a good copy back, for the messages of unreadable vaults
 REPAIR_HINT = ("re-copy the vault folder from its source, or regenerate it "
-               "(python -m torchrl_coda.train.collect)")
+               "(python -m torchrl_coda.train.dataset_generator.collect)")
 
 
 class VaultError(ValueError):

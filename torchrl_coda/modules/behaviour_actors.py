@@ -2,7 +2,7 @@
 
 ``<vault>/policies/<uid>_actor_<i>.pt`` holds agent i's deterministic MATD3 actor (an
 ``nn.Sequential`` MLP ``O -> W -> W -> A`` with ReLU and a tanh output; DESIGN §7 / the vaults'
-README; ``python -m torchrl_coda.train.collect`` writes the same files). :func:`load_behaviour_actors`
+README; ``python -m torchrl_coda.train.dataset_generator.collect`` writes the same files). :func:`load_behaviour_actors`
 stacks them into one ``TensorDictModule`` that reads ``("agent", "observation") [*B, N, O]`` and
 writes ``("agent", "action") [*B, N, A]``: the shape ``PolicyGuidance`` and the learner's evaluation
 expect. Agents whose MLPs have one shape run batched (:class:`~torchrl_coda.modules.AgentMLP`);

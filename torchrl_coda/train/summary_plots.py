@@ -1,94 +1,20 @@
-"""Figures of the MaMuJoCo comparison from a :func:`~torchrl_coda.train.summary.summarise` result:
-final returns as a fraction of the dataset mean (:func:`plot_bars`), evaluation curves
-(:func:`plot_curves`) and the critic's values against the Monte-Carlo reference (:func:`plot_critic`)."""
+"""Moved to :mod:`torchrl_coda.train.mamujoco.summary_plots` (the train package's rooms: one sub-package per job).
 
-from __future__ import annotations
+Kept for one release so that old imports still work;
+it warns and re-exports the new module (its private names too, through ``__getattr__``).
+"""
 
-import math
-from pathlib import Path
+import importlib as _importlib
+import warnings
 
-from torchrl_coda.train.summary import COLOURS, arm_label, arms_present, datasets_of
+from torchrl_coda.train.mamujoco.summary_plots import *  # noqa: F401,F403 (the deprecated re-export)
 
-__all__ = ["plot_bars", "plot_curves", "plot_critic"]
+_new = _importlib.import_module("torchrl_coda.train.mamujoco.summary_plots")
 
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+warnings.warn("torchrl_coda.train.summary_plots moved to torchrl_coda.train.mamujoco.summary_plots; "
+              "the old name goes in the next release",
+              DeprecationWarning, stacklevel=2)
 
 
-def plot_bars(summary: dict, path: str | Path) -> None:
-    """Paper-style bars: each method's final return as a fraction of the dataset's mean return, ± s.e."""
-    plt = _plt()
-    datasets = datasets_of(summary)
-    methods = arms_present({d: summary[d] for d in datasets})
-    fig, ax = plt.subplots(figsize=(2.2 + 1.6 * len(datasets), 3.5))
-    width = 0.8 / max(len(methods), 1)
-    for j, m in enumerate(methods):
-        xs, ys, es = [], [], []
-        for i, ds in enumerate(datasets):
-            g, ref = summary[ds]["methods"].get(m), summary[ds]["dataset_mean_return"]
-            if g is None or not ref:
-                continue
-            xs.append(i + (j - (len(methods) - 1) / 2) * width)
-            ys.append(g["mean"] / ref)
-            es.append(0.0 if math.isnan(g["se"]) else g["se"] / abs(ref))
-        ax.bar(xs, ys, width, yerr=es, capsize=3, label=arm_label(m), color=COLOURS.get(m))
-    ax.axhline(1.0, color="k", lw=0.8, ls="--")
-    ax.set_xticks(range(len(datasets)), datasets)
-    ax.set_ylabel("final return / dataset mean return")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def plot_curves(summary: dict, path: str | Path) -> None:
-    """Evaluation return against updates, one panel per dataset, mean ± s.e. over seeds per method."""
-    plt = _plt()
-    datasets = datasets_of(summary)
-    fig, axes = plt.subplots(1, len(datasets), figsize=(4.2 * len(datasets), 3.4), squeeze=False)
-    for ax, ds in zip(axes[0], datasets):
-        for m in arms_present({ds: summary[ds]}):
-            g = summary[ds]["methods"][m]
-            st = [c["step"] for c in g["curve"]]
-            mu = [c["mean"] for c in g["curve"]]
-            se = [0.0 if math.isnan(c["se"]) else c["se"] for c in g["curve"]]
-            line, = ax.plot(st, mu, marker="o", label=g["label"], color=COLOURS.get(m))
-            ax.fill_between(st, [a - b for a, b in zip(mu, se)], [a + b for a, b in zip(mu, se)],
-                            color=line.get_color(), alpha=0.2)
-        if summary[ds]["dataset_mean_return"]:
-            ax.axhline(summary[ds]["dataset_mean_return"], color="k", lw=0.8, ls="--", label="dataset mean")
-        ax.set(title=ds, xlabel="update", ylabel="eval return")
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-
-
-def plot_critic(summary: dict, path: str | Path) -> None:
-    """Mean ``Q`` on dataset actions (solid) and on policy actions (dashed) against updates, per dataset,
-    for every method with a critic, beside the dataset's Monte-Carlo return-to-go (dotted)."""
-    plt = _plt()
-    datasets = datasets_of(summary)
-    fig, axes = plt.subplots(1, len(datasets), figsize=(4.2 * len(datasets), 3.4), squeeze=False)
-    for ax, ds in zip(axes[0], datasets):
-        for m, g in summary[ds]["methods"].items():
-            pts = g["critic_curve"]
-            if not pts:
-                continue
-            st = [p["step"] for p in pts]
-            line, = ax.plot(st, [p["q_data"] for p in pts], label=f"{g['label']}: Q(s, a_data)", color=COLOURS.get(m))
-            ax.plot(st, [p["q_policy"] for p in pts], ls="--", color=line.get_color(), label=f"{g['label']}: Q(s, a_pi)")
-        if summary[ds].get("q_monte_carlo"):
-            ax.axhline(summary[ds]["q_monte_carlo"], color="k", lw=0.8, ls=":", label="dataset MC return-to-go")
-        ax.set(title=ds, xlabel="update", ylabel="mean Q")
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=6)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+def __getattr__(name):
+    return getattr(_new, name)

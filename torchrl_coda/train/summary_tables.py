@@ -1,151 +1,20 @@
-"""Markdown of the MaMuJoCo comparison from a :func:`~torchrl_coda.train.summary.summarise` result.
+"""Moved to :mod:`torchrl_coda.train.mamujoco.summary_tables` (the train package's rooms: one sub-package per job).
 
-:func:`markdown_table` gives the returns, :func:`realism_table` each arm's synthetic-pool realism and
-generation cost beside its return, :func:`paired_table` the paired differences with their 95 % t
-intervals, and :func:`results_page` all three as one page, with the commands that made it.
+Kept for one release so that old imports still work;
+it warns and re-exports the new module (its private names too, through ``__getattr__``).
 """
 
-from __future__ import annotations
+import importlib as _importlib
+import warnings
 
-import math
-from collections.abc import Sequence
-from pathlib import Path
+from torchrl_coda.train.mamujoco.summary_tables import *  # noqa: F401,F403 (the deprecated re-export)
 
-from torchrl_coda.train.summary import ARM_ORDER, arm_label, arms_present, datasets_of
+_new = _importlib.import_module("torchrl_coda.train.mamujoco.summary_tables")
 
-__all__ = ["markdown_table", "realism_table", "paired_table", "results_page"]
-
-
-def _fmt(m, se):
-    if m is None or (isinstance(m, float) and math.isnan(m)):
-        return "–"
-    return f"{m:.1f}" if (se is None or math.isnan(se)) else f"{m:.1f} ± {se:.1f}"
+warnings.warn("torchrl_coda.train.summary_tables moved to torchrl_coda.train.mamujoco.summary_tables; "
+              "the old name goes in the next release",
+              DeprecationWarning, stacklevel=2)
 
 
-def markdown_table(summary: dict, order: Sequence[str] = ARM_ORDER, fractions: bool = False) -> str:
-    """Rows: datasets; columns: the dataset's mean return and each arm's return (mean ± s.e., n).
-
-    ``fractions=True`` adds each mean as a percentage of the dataset mean. Arms not in ``order``
-    follow it, sorted.
-    """
-    summary = {k: summary[k] for k in datasets_of(summary)}
-    present = arms_present(summary, order)
-    head = ["dataset", "dataset mean"] + [arm_label(m) for m in present]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for ds, e in summary.items():
-        cells = [ds, _fmt(e["dataset_mean_return"], None)]
-        for m in present:
-            g = e["methods"].get(m)
-            pct = (f", {100 * g['fraction_of_dataset_mean']:.0f} %" if fractions and g is not None
-                   and g["fraction_of_dataset_mean"] is not None else "")
-            cells.append("–" if g is None else f"{_fmt(g['mean'], g['se'])} (n={len(g['final_returns'])}{pct})")
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-def _pct(x):
-    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:+.1f} %"
-
-
-def _num(x, fmt="{:.3f}"):
-    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else fmt.format(x)
-
-
-def _scales(g: dict) -> str:
-    chosen = g["diagnostics"].get("chosen_guidance_scales") or []
-    if not chosen:
-        return "–"
-    asked = g["diagnostics"].get("guidance_scales") or []
-    values = sorted(float(v) for v in chosen)
-    if asked != ["auto"] and len(set(values)) == 1:
-        return f"{values[0]:g}"
-    return f"{values[0]:g}–{values[-1]:g} (median {values[len(values) // 2]:g})"
-
-
-def realism_table(summary: dict, order: Sequence[str] = ARM_ORDER) -> str:
-    """One row per (dataset, arm with synthetic data): return, λ used at the refreshes, the pools' realism
-    (state and reward error of the one-step re-simulation, observation mismatch; mean over refreshes
-    and seeds), the pools' on-policy log-likelihood fresh and stale at the same refreshes with their
-    paired difference, and the fraction of training time spent generating."""
-    head = ["dataset", "arm", "return (% of dataset)", "λ at refreshes", "pool state error (std)",
-            "pool reward error", "pool obs mismatch", "pool logp fresh / stale", "stale − fresh (stale higher)",
-            "generation / train"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for ds in datasets_of(summary):
-        e = summary[ds]
-        for m in arms_present({ds: e}, order):
-            g = e["methods"][m]
-            d = g["diagnostics"]
-            if d.get("pool_logp") is None:
-                continue
-            r = d.get("pool_realism") or {}
-            frac = g["fraction_of_dataset_mean"]
-            ret = _fmt(g["mean"], g["se"]) + ("" if frac is None else f" ({100 * frac:.0f} %)")
-            lines.append("| " + " | ".join([
-                ds, g["label"], ret, _scales(g), _num(r.get("state_error")), _num(r.get("reward_error_rel")),
-                _num(r.get("observation_mismatch")),
-                f"{_num(d.get('fresh_pool_logp'), '{:.3f}')} / {_num(d.get('stale_pool_logp'), '{:.3f}')}",
-                _stale_minus_fresh(d),
-                _num(g["seconds_mean"].get("generation_fraction_of_train"), "{:.0%}")]) + " |")
-    return "\n".join(lines)
-
-
-def _stale_minus_fresh(d: dict) -> str:
-    if d.get("stale_minus_fresh_logp") is None:
-        return "–"
-    return f"{d['stale_minus_fresh_logp']:+.4f} ({d['stale_above_fresh_fraction']:.0%})"
-
-
-def paired_table(summary: dict) -> str:
-    """One row per (dataset, pair): the mean paired difference of final returns over matched seeds,
-    its 95 % t interval, both as a percentage of the dataset's mean return, and n."""
-    head = ["dataset", "difference", "n", "mean ± s.e.", "95 % CI", "mean, % of dataset", "95 % CI, % of dataset"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    for ds in datasets_of(summary):
-        for p in summary[ds].get("paired", []):
-            f = p["fraction_of_dataset_mean"]
-            ci = "–" if math.isnan(p["ci_low"]) else f"[{p['ci_low']:.1f}, {p['ci_high']:.1f}]"
-            ci_pct = "–" if f["ci_low"] is None or math.isnan(f["ci_low"]) else f"[{_pct(f['ci_low'])}, {_pct(f['ci_high'])}]"
-            lines.append("| " + " | ".join([ds, p["label"], str(p["n"]), _fmt(p["mean"], p["se"]), ci,
-                                            _pct(f["mean"]), ci_pct]) + " |")
-    return "\n".join(lines)
-
-
-def results_page(summary: dict, command: str, figures: Sequence[str] = (), title: str = "MaMuJoCo comparison") -> str:
-    """The whole results page: how it was made, the three tables, the figures, the commits and the time.
-
-    Args:
-        summary: a :func:`~torchrl_coda.train.summary.summarise` result.
-        command: the command that wrote the page (printed on it: the page is never edited by hand).
-        figures: paths of the figures, relative to the page.
-    """
-    datasets = datasets_of(summary)
-    commits = sorted({c for ds in datasets for g in summary[ds]["methods"].values() for c in g.get("commits", [])})
-    at = {summary[ds]["at_update"] for ds in datasets}
-    lines = [f"# {title}", "",
-             f"Generated by `{command}` from the runs' `summary.json` files; do not edit by hand.", "",
-             "Final return: each seed's mean over its deterministic evaluation episodes at "
-             + ("its last evaluation" if at == {None} else f"update {', '.join(str(a) for a in sorted(at, key=str))}")
-             + "; mean ± standard error over seeds, n seeds, and the percentage of the dataset's mean episode return.",
-             "", "## Returns", "", markdown_table(summary, fractions=True), "",
-             "## Paired differences over matched seeds", "",
-             "Each seed's difference of final returns between two arms (same seed: same initialisation and "
-             "real batches); 95 % interval of Student's t with n − 1 degrees of freedom.", "",
-             paired_table(summary), "",
-             "## Synthetic pools: realism and on-policy likelihood", "",
-             "Mean over every refresh of every seed. State and reward error: one-step MuJoCo re-simulation of "
-             "the pool's windows, in units of the data's per-dimension std and of the reward std "
-             "(`torchrl_coda.realism`). Log-likelihood: nats per action entry under the current policy, of "
-             "the pool just made (fresh) and of the previous pool at the same moment (stale), over the refreshes "
-             "that have both (the first, at update 0, has no previous pool); stale − fresh is their paired "
-             "difference, with the fraction of refreshes where the stale pool scores higher.", "",
-             realism_table(summary), ""]
-    if figures:
-        lines += ["## Figures", ""] + [f"![{Path(f).stem}]({f})" for f in figures] + [""]
-    lines += ["## Time", "", "| dataset | runs | run time, all runs (h) | wall span (h) |", "|---|---|---|---|"]
-    for ds in datasets:
-        t = summary[ds].get("time") or {}
-        lines.append(f"| {ds} | {t.get('runs', '–')} | {_num(t.get('run_hours'), '{:.2f}')} | "
-                     f"{_num(t.get('wall_hours'), '{:.2f}')} |")
-    lines += ["", "Code: " + (", ".join(f"`{c[:12]}`" for c in commits) if commits else "not recorded"), ""]
-    return "\n".join(lines)
+def __getattr__(name):
+    return getattr(_new, name)

@@ -22,10 +22,10 @@ latest cannot be read (:func:`~torchrl_coda.checkpoint.load_latest_or_previous`)
 that cannot be read is rebuilt from the final checkpoint, with a warning.
 
 The configuration (:class:`MaMuJoCoTrainConfig`, :func:`arm_name`, :func:`run_dir`) is in
-:mod:`torchrl_coda.train.mamujoco_config`, the vault / env helpers (:func:`load_windows`,
+:mod:`torchrl_coda.train.mamujoco.config`, the vault / env helpers (:func:`load_windows`,
 :func:`check_data_against_env`, :func:`make_env`, :func:`evaluate_actor`) in
-:mod:`torchrl_coda.train.mamujoco_env` and the diffusion model's fit in
-:mod:`torchrl_coda.train.mamujoco_diffusion`; all are re-exported here.
+:mod:`torchrl_coda.train.mamujoco.env` and the diffusion model's fit in
+:mod:`torchrl_coda.train.mamujoco.diffusion`; all are re-exported by the package (:mod:`torchrl_coda.train.mamujoco`).
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ from torchrl_coda.modules.gru_actor import GRUActor, GRUActorConfig
 from torchrl_coda.objectives.maddpg_bc import BCLoss, MADDPGBCConfig, MADDPGBCLoss
 from torchrl_coda.replay.transforms import CODATransform
 from torchrl_coda.realism import realism_report
-from torchrl_coda.train.mamujoco_config import (
+from torchrl_coda.train.mamujoco.config import (
     DIFFUSION_OBSERVATIONS,
     LEARNERS,
     METHODS,
@@ -66,14 +66,14 @@ from torchrl_coda.train.mamujoco_config import (
     arm_name,
     run_dir,
 )
-from torchrl_coda.train.mamujoco_diffusion import (  # noqa: F401 (diffusion_config: re-exported)
+from torchrl_coda.train.mamujoco.diffusion import (  # noqa: F401 (diffusion_config: re-exported)
     adaptive_scale,
     diffusion_config,
     fit_or_load_diffusion,
     realism_judge,
     unguided_state_error,
 )
-from torchrl_coda.train.mamujoco_env import check_data_against_env, evaluate_actor, load_windows, make_env
+from torchrl_coda.train.mamujoco.env import check_data_against_env, evaluate_actor, load_windows, make_env
 from torchrl_coda.utils import resolve_device
 
 __all__ = [
@@ -334,7 +334,7 @@ def train_mamujoco(cfg: MaMuJoCoTrainConfig, progress: bool = True) -> dict:
 def code_version() -> dict:
     """The git commit of the package's checkout and whether its tracked files differ from it
     (``{"commit": None}`` outside a git checkout): every arm of a comparison should name one commit."""
-    root = Path(__file__).resolve().parents[2]
+    root = Path(__file__).resolve().parents[3]
     try:
         commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
         dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True,

@@ -1,0 +1,329 @@
+"""Tables and plots of the MaMuJoCo comparison from the runs' ``summary.json`` files.
+
+:func:`collect_runs` reads every finished run under a root; :func:`summarise` groups them by
+(dataset, learner, method) into mean ± standard error over seeds of the final evaluation return
+(each seed's own mean over its evaluation episodes), learning curves, and the CODA diagnostics
+(on-policy log-likelihood of the synthetic pool, critic values on real vs synthetic rows), read at the
+last evaluation or at a given update (``at=``, e.g. to compare 10k-update runs with the first half of
+20k-update runs). The learner diagnostics sit beside them: the critic's mean ``Q`` on dataset and on
+policy actions over training against the dataset's Monte-Carlo discounted return-to-go (what a
+converged critic of the behaviour data would give), and the fraction of evaluation episodes that
+fail (return below half the dataset mean). Runs are grouped by arm (learner, method and, for CODA, the
+guidance scale), and :func:`paired_differences` compares arms over matched seeds.
+``train/mamujoco/summary_tables.py`` renders the result as Markdown, ``train/mamujoco/summary_plots.py`` as figures.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import defaultdict
+from collections.abc import Sequence
+from pathlib import Path
+
+from torchrl_coda.checkpoint import read_json_or_none
+from torchrl_coda.train.mamujoco.config import arm_name
+from torchrl_coda.train.mamujoco.paired import paired_difference, seeds_to_finals
+
+__all__ = ["collect_runs", "mean_se", "dataset_mean_return", "discounted_return_to_go", "dataset_q_reference", "summarise",
+           "paired_differences", "arm_of", "arm_label", "arms_present", "datasets_of"]
+
+GAMMA = 0.99  # MADDPGBCConfig.gamma: the discount of the critic the Monte-Carlo reference is compared with
+FAILED_FRACTION = 0.5  # an evaluation episode "fails" below this fraction of the dataset mean return
+
+ARM_ORDER = ("maddpg_bc-none", "maddpg_bc-diffusion", "maddpg_bc-coda-auto", "maddpg_bc-coda-0.6", "bc-none")
+COLOURS = {"maddpg_bc-none": "tab:green", "maddpg_bc-diffusion": "tab:orange", "maddpg_bc-coda-auto": "tab:blue",
+           "maddpg_bc-coda-0.6": "tab:purple", "bc-none": "tab:gray"}
+METHOD_LABELS = {
+    ("maddpg_bc", "none"): "MADDPG+BC",
+    ("maddpg_bc", "diffusion"): "+ unconditional diffusion",
+    ("maddpg_bc", "coda"): "+ CODA",
+    ("bc", "none"): "BC only",
+}
+# the comparisons the table reports as paired differences (a − b over matched seeds)
+PAIRS = (("maddpg_bc-coda-auto", "maddpg_bc-none"), ("maddpg_bc-coda-0.6", "maddpg_bc-none"),
+         ("maddpg_bc-diffusion", "maddpg_bc-none"), ("maddpg_bc-coda-auto", "maddpg_bc-coda-0.6"),
+         ("maddpg_bc-coda-auto", "maddpg_bc-diffusion"))
+POOL_REALISM_KEYS = ("state_error", "reward_error_rel", "observation_mismatch")
+
+
+def arm_of(run: dict) -> str:
+    """A run's arm (:func:`~torchrl_coda.train.mamujoco.arm_name`): recorded, or rebuilt from its config."""
+    if run.get("arm"):
+        return run["arm"]
+    return arm_name(run["learner"], run["method"], run.get("config", {}).get("guidance_scale", "0.6"))
+
+
+def arm_label(arm: str) -> str:
+    """``"+ CODA (λ auto)"``, ``"+ CODA (λ = 0.6)"``, ``"MADDPG+BC"``, ..."""
+    learner, method, *scale = arm.split("-", 2)
+    label = METHOD_LABELS.get((learner, method), f"{learner}-{method}")
+    if scale:
+        label += " (λ auto)" if scale[0] == "auto" else f" (λ = {scale[0]})"
+    return label
+
+
+def collect_runs(root: str | Path) -> list[dict]:
+    """Every finished run's summary under ``root`` (``<root>/<dataset>/<arm>/seed<k>/summary.json``)."""
+    runs = []
+    for path in sorted(Path(root).glob("*/*/seed*/summary.json")):
+        s = read_json_or_none(path, "the run is left out (re-run it to rewrite its summary)")
+        if s is not None and s.get("finished"):
+            s["path"] = str(path.parent)
+            s["finished_at"] = path.stat().st_mtime  # the summary is written when the run ends
+            runs.append(s)
+    return runs
+
+
+def mean_se(values: Sequence[float]) -> tuple[float, float]:
+    """Mean and standard error ``std(ddof=1) / sqrt(n)`` (``nan`` s.e. for one value)."""
+    n = len(values)
+    if n == 0:
+        return math.nan, math.nan
+    m = sum(values) / n
+    if n == 1:
+        return m, math.nan
+    var = sum((v - m) ** 2 for v in values) / (n - 1)
+    return m, math.sqrt(var / n)
+
+
+def dataset_mean_return(vault: str | Path, uid: str) -> float | None:
+    """The dataset's mean episode return: its data card (``<vault>/<uid>.json``) or, without one, the vault."""
+    card = Path(vault) / f"{uid}.json"
+    if card.exists():
+        return float(json.loads(card.read_text())["return_mean"])
+    if not (Path(vault) / uid).exists():
+        return None
+    from torchrl_coda.data.vault import episode_returns, load_vault
+
+    return float(episode_returns(load_vault(vault, uid)).mean())
+
+
+def discounted_return_to_go(reward, episode, terminated, gamma: float = GAMMA):
+    """``G_t = r_t + γ G_{t+1}`` within each episode (0 after its last stored step or a terminal).
+
+    Args:
+        reward: ``[T]`` team reward of each transition.
+        episode: ``[T]`` episode id (rows of one episode contiguous, in time order).
+        terminated: ``[T]`` bool.
+
+    Returns:
+        ``[T]`` float64 tensor. A critic trained by bootstrapping on the behaviour data converges to
+        about this on dataset actions (slightly above at time-limit ends, which it bootstraps through).
+    """
+    import torch
+
+    r = reward.reshape(-1).double().tolist()
+    ep = episode.reshape(-1).tolist()
+    term = terminated.reshape(-1).bool().tolist()
+    g, out = 0.0, [0.0] * len(r)
+    for t in range(len(r) - 1, -1, -1):
+        if t == len(r) - 1 or ep[t + 1] != ep[t] or term[t]:
+            g = 0.0
+        g = r[t] + gamma * g
+        out[t] = g
+    return torch.tensor(out, dtype=torch.float64)
+
+
+def dataset_q_reference(vault: str | Path, uid: str, gamma: float = GAMMA) -> float | None:
+    """Mean discounted return-to-go over the dataset's transitions (the scale a converged critic reaches)."""
+    if not (Path(vault) / uid).exists():
+        return None
+    from torchrl_coda.data.vault import EPISODE, load_vault
+
+    td = load_vault(vault, uid)
+    reward = td.get(("next", "agent", "reward")).reshape(td.shape[0], -1).mean(-1)
+    terminated = td.get(("next", "terminated")).reshape(td.shape[0], -1).any(-1)
+    return float(discounted_return_to_go(reward, td.get(EPISODE), terminated, gamma).mean())
+
+
+def _tail_mean(history: list[dict], key: str, frac: float = 0.25) -> float | None:
+    pts = [h[key] for h in history if key in h]
+    if not pts:
+        return None
+    k = max(1, int(len(pts) * frac))
+    return sum(pts[-k:]) / k
+
+
+def _eval_at(run: dict, at: int | None) -> dict | None:
+    if at is None:
+        return run["evals"][-1] if run.get("evals") else None
+    return next((e for e in run.get("evals", []) if e["step"] == at), None)
+
+
+def _until(run: dict, at: int | None) -> dict:
+    """The run with its logs cut at update ``at``."""
+    if at is None:
+        return run
+    return {**run, "history": [h for h in run["history"] if h["step"] <= at],
+            "evals": [e for e in run["evals"] if e["step"] <= at],
+            "refreshes": [e for e in run.get("refreshes", []) if e.get("step", 0) <= at]}
+
+
+def _critic_curve(rs: Sequence[dict], every: int = 500) -> list[dict]:
+    """Mean over seeds of ``q_data`` / ``q_policy`` at every ``every``-th logged update."""
+    by_step: dict[int, dict[str, list[float]]] = defaultdict(lambda: defaultdict(list))
+    for r in rs:
+        for h in r["history"]:
+            if h["step"] % every == 0 and "q_data" in h:
+                for k in ("q_data", "q_policy"):
+                    by_step[h["step"]][k].append(h[k])
+    return [{"step": st, **{k: sum(v) / len(v) for k, v in d.items()}, "n": len(d["q_data"])}
+            for st, d in sorted(by_step.items())]
+
+
+def summarise(runs: Sequence[dict], at: int | None = None, q_reference: bool = True) -> dict:
+    """Group runs by dataset and arm (learner, method and CODA's λ): return mean ± s.e., curves,
+    diagnostics (with the synthetic pools' realism), and the paired differences of :data:`PAIRS`.
+
+    Args:
+        runs: from :func:`collect_runs`.
+        at: read every run at its evaluation of update ``at`` (runs without one are left out and
+            counted in ``"left_out"``); ``None``: each run's last evaluation.
+        q_reference: also compute each dataset's Monte-Carlo return-to-go (reads the vault).
+    """
+    groups: dict[str, dict[str, list[dict]]] = defaultdict(lambda: defaultdict(list))
+    left_out = defaultdict(int)
+    for r in runs:
+        name = arm_of(r)
+        final = _eval_at(r, at)
+        if final is None:
+            left_out[f"{r['dataset']}/{name}"] += 1
+            continue
+        groups[r["dataset"]][name].append({**_until(r, at), "_final": final})
+    out = {}
+    for ds, by_method in groups.items():
+        any_run = next(iter(by_method.values()))[0]
+        vault = any_run["config"]["vault"]
+        ref = dataset_mean_return(vault, ds)
+        entry = {"dataset_mean_return": ref, "at_update": at,
+                 "q_monte_carlo": dataset_q_reference(vault, ds) if q_reference else None, "methods": {}}
+        for name, rs in sorted(by_method.items()):
+            finals = [r["_final"]["mean"] for r in rs]
+            episodes = [x for r in rs for x in r["_final"].get("returns", [])]
+            m, se = mean_se(finals)
+            steps = sorted({e["step"] for r in rs for e in r["evals"]})
+            curve = []
+            for st in steps:
+                vals = [e["mean"] for r in rs for e in r["evals"] if e["step"] == st]
+                cm, cse = mean_se(vals)
+                curve.append({"step": st, "mean": cm, "se": cse, "n": len(vals)})
+            diag = {
+                "q_data_real": _tail_mean_all(rs, "q_data_real"),
+                "q_data_synthetic": _tail_mean_all(rs, "q_data_synthetic"),
+                "q_data": _tail_mean_all(rs, "q_data"),
+                "q_policy": _tail_mean_all(rs, "q_policy"),
+                "pool_logp": _refresh_mean(rs, "pool_logp"),
+                **_fresh_and_stale(rs),
+                "real_logp": _refresh_mean(rs, "real_logp"),
+                "guidance_scales": sorted({str(r["config"]["guidance_scale"]) for r in rs}),
+                "chosen_guidance_scales": _refresh_values(rs, "guidance_scale"),
+                "pool_realism": {k: _pool_realism_mean(rs, k) for k in POOL_REALISM_KEYS},
+                "failed_episode_fraction": (sum(x < FAILED_FRACTION * ref for x in episodes) / len(episodes)
+                                            if ref and episodes else None),
+                "median_episode_return": sorted(episodes)[len(episodes) // 2] if episodes else None,
+            }
+            last_q = [next((h["q_data"] for h in reversed(r["history"]) if "q_data" in h), None) for r in rs]
+            last_q = [q for q in last_q if q is not None]
+            if last_q and entry["q_monte_carlo"]:
+                diag["final_q_data_over_monte_carlo"] = sum(last_q) / len(last_q) / entry["q_monte_carlo"]
+            secs = [r["seconds"] for r in rs]
+            entry["methods"][name] = {
+                "label": arm_label(name),
+                "seeds": [r["seed"] for r in rs],
+                "final_returns": finals,
+                "episode_returns": [r["_final"].get("returns", []) for r in rs],
+                "mean": m,
+                "se": se,
+                "fraction_of_dataset_mean": (m / ref) if ref else None,
+                "updates": sorted({r["config"]["updates"] for r in rs}),
+                "curve": curve,
+                "critic_curve": _critic_curve(rs),
+                "diagnostics": diag,
+                "seconds_mean": {k: sum(s.get(k) or 0.0 for s in secs) / len(secs)
+                                 for k in ("train", "eval", "generation", "pool_realism", "updates_per_s",
+                                           "generation_fraction_of_train")},
+                "seconds_total": sum(_run_seconds(r) for r in rs),
+                "commits": sorted({str((r.get("code") or {}).get("commit")) for r in rs}),
+            }
+        entry["paired"] = paired_differences(entry["methods"], ref)
+        entry["time"] = _time_of([r for rs in by_method.values() for r in rs])
+        out[ds] = entry
+    if left_out:
+        out["_left_out"] = dict(left_out)
+    return out
+
+
+def paired_differences(methods: dict, dataset_mean: float | None = None, pairs=PAIRS) -> list[dict]:
+    """``a − b`` of final returns over the seeds both arms ran, for each pair of :data:`PAIRS` present,
+    with its 95 % t interval (:func:`~torchrl_coda.train.mamujoco.paired.paired_difference`) and, given the
+    dataset's mean return, the same as a fraction of it."""
+    out = []
+    for a, b in pairs:
+        if a not in methods or b not in methods:
+            continue
+        d = paired_difference(seeds_to_finals(methods[a]["seeds"], methods[a]["final_returns"]),
+                              seeds_to_finals(methods[b]["seeds"], methods[b]["final_returns"]))
+        frac = {k: d[k] / dataset_mean if dataset_mean else None for k in ("mean", "ci_low", "ci_high")}
+        out.append({"a": a, "b": b, "label": f"{arm_label(a)} − {arm_label(b)}", **d,
+                    "fraction_of_dataset_mean": frac})
+    return out
+
+
+def _run_seconds(run: dict) -> float:
+    return sum(run["seconds"].get(k) or 0.0 for k in ("setup", "train", "eval", "pool_realism"))
+
+
+def _time_of(rs: Sequence[dict]) -> dict:
+    """Run time summed over runs and the wall span from the first run's start (its end less its run
+    time) to the last run's end; the span covers any pauses between sittings."""
+    ends = [r["finished_at"] for r in rs if r.get("finished_at")]
+    starts = [r["finished_at"] - _run_seconds(r) for r in rs if r.get("finished_at")]
+    return {"runs": len(rs), "run_hours": sum(_run_seconds(r) for r in rs) / 3600,
+            "wall_hours": (max(ends) - min(starts)) / 3600 if ends else None}
+
+
+def _refresh_values(rs, key):
+    return [e[key] for r in rs for e in r.get("refreshes", []) if e.get(key) is not None]  # (unguided: None)
+
+
+def _pool_realism_mean(rs, key):
+    vals = [e["pool_realism"][key] for r in rs for e in r.get("refreshes", [])
+            if key in (e.get("pool_realism") or {}) and e["pool_realism"][key] is not None]
+    return sum(vals) / len(vals) if vals else None
+
+
+def _tail_mean_all(rs, key):
+    vals = [v for v in (_tail_mean(r["history"], key) for r in rs) if v is not None]
+    return sum(vals) / len(vals) if vals else None
+
+
+def _fresh_and_stale(rs) -> dict:
+    """The pools' on-policy log-likelihood fresh and stale over the same refreshes: those with a previous
+    pool (the first refresh, at update 0, has none, and its fresh pool scores far lower under the
+    untrained policy), and their paired difference ``stale − fresh`` (both scored by the same policy)."""
+    pairs = [(e["pool_logp"], e["stale_pool_logp"]) for r in rs for e in r.get("refreshes", [])
+             if e.get("pool_logp") is not None and e.get("stale_pool_logp") is not None]
+    if not pairs:
+        return {"fresh_pool_logp": None, "stale_pool_logp": None, "stale_minus_fresh_logp": None,
+                "stale_above_fresh_fraction": None}
+    n = len(pairs)
+    return {"fresh_pool_logp": sum(f for f, _ in pairs) / n, "stale_pool_logp": sum(s for _, s in pairs) / n,
+            "stale_minus_fresh_logp": sum(s - f for f, s in pairs) / n,
+            "stale_above_fresh_fraction": sum(s > f for f, s in pairs) / n}
+
+
+def _refresh_mean(rs, key):
+    vals = [e[key] for r in rs for e in r.get("refreshes", []) if key in e]
+    return sum(vals) / len(vals) if vals else None
+
+
+def datasets_of(summary: dict) -> list[str]:
+    """The dataset entries of a :func:`summarise` result (without its ``"_left_out"`` note)."""
+    return [k for k in summary if not k.startswith("_")]
+
+
+def arms_present(summary: dict, order: Sequence[str] = ARM_ORDER) -> list[str]:
+    """The arms of the summary's datasets: those of ``order`` first, in its order, then any others sorted."""
+    found = {m for e in summary.values() for m in e["methods"]}
+    return [m for m in order if m in found] + sorted(found - set(order))
