@@ -2,7 +2,7 @@
 
 A task runs the very command line of the local launcher (:func:`~torchrl_coda.train.mamujoco.sweep.fit_command`,
 :func:`~torchrl_coda.train.mamujoco.sweep.train_command`) as a subprocess with one thread, its output appended to
-the same log file (:func:`~torchrl_coda.train.mamujoco.sweep.run_logged`): a run's results cannot depend on the
+the same log file (:func:`~torchrl_coda.train.mamujoco.grid.run_logged`): a run's results cannot depend on the
 launcher, and the train script skips a finished run and resumes an interrupted one from its run folder,
 as it does under the local launcher. A run that needs a diffusion model the grid fits waits for that
 fit's task; the other runs start at once.
@@ -26,9 +26,9 @@ from collections.abc import Callable, Sequence
 from types import ModuleType
 
 from torchrl_coda.train.mamujoco.config import MaMuJoCoTrainConfig
-from torchrl_coda.train.mamujoco.sweep import (
+from torchrl_coda.train.mamujoco.grid import (
     STOP_GRACE_S,
-    _fits_needed,
+    fits_needed,
     fit_command,
     fit_log,
     grid_commands,
@@ -110,7 +110,7 @@ def connect(ray: ModuleType, address: str | None, num_cpus: int) -> bool:
 
 
 def _run_after(command: Sequence[str], log: str, after: int | None = None) -> int:
-    """The Ray task: :func:`~torchrl_coda.train.mamujoco.sweep.run_logged` (``after``: a fit's status, waited for)."""
+    """The Ray task: :func:`~torchrl_coda.train.mamujoco.grid.run_logged` (``after``: a fit's status, waited for)."""
     return run_logged(command, log)
 
 
@@ -164,7 +164,7 @@ def run_grid_ray(configs: Sequence[MaMuJoCoTrainConfig], num_cpus: int = 2, addr
         task = ray.remote(num_cpus=1)(_run_after)
         todo = [c for c in configs if run_status(c) != "finished"]
         fits, tasks = {}, {}
-        for c in _fits_needed(configs):
+        for c in fits_needed(configs):
             fits[c.model_path()] = ref = task.remote(fit_command(c), str(fit_log(c)))
             tasks[ref] = ("fit", fit_command(c))
         if fits:
