@@ -182,7 +182,8 @@ def realism_report(windows: TensorDictBase, reference: RealismReference, *, simu
     s = reference.state_dim
     lag1 = lag1_autocorrelation(feats)
     constant = reference.state_constant.cpu()  # no autocorrelation: left out, listed as None
-    diff = torch.where(constant, 0.0, (lag1 - reference.data_lag1)[:s]).nan_to_num(0.0)
+    # a channel that varies in the data but not in the windows has none either: the largest miss (2)
+    diff = torch.where(constant, 0.0, (lag1 - reference.data_lag1)[:s].nan_to_num(2.0))
     listed = lambda v: [None if c else float(x) for x, c in zip(v[:s], constant)]  # noqa: E731
     report.temporal = {
         "lag1": listed(lag1), "data_lag1": listed(reference.data_lag1),
