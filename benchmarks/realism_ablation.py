@@ -71,7 +71,8 @@ CHANGES = {
     "w64_standard": "w64 + z-score normaliser (49 channels)",
     "obs_derived_w64_standard": "obs_derived_w64 + z-score normaliser",
     "std_w96": "obs_derived_w64_standard + width 96",
-    "std_w128": "obs_derived_w64_standard + width 128",
+    "std_w128": "obs_derived_w64_standard + width 128 (fitted on an AVX2-only EPYC beside other jobs, the "
+                "seconds those of its last 3711 steps: not comparable)",
     "std_w64_diff": "obs_derived_w64_standard + one-step state differences generated instead of states "
                     "(fitted on an AVX2-only EPYC beside other jobs: its seconds are not comparable)",
     "std_w64_levels3": "obs_derived_w64_standard + a third level (1, 2, 4)",
