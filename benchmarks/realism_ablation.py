@@ -42,6 +42,10 @@ VARIANTS: dict[str, dict] = {
     # from here on, one change at a time to obs_derived_w64_standard
     "std_w96": {**_STD, "unet": {"dim": 96}},
     "std_w128": {**_STD, "unet": {"dim": 128}},
+    # sampling only, on the width-128 model: churn below sigma 5, 80 Heun steps, the raw weights (no EMA)
+    "std_w128_smax5": {"reuse": "std_w128", "sampler": {"S_max": 5.0}},
+    "std_w128_steps80": {"reuse": "std_w128", "sampler": {"num_steps": 80}},
+    "std_w128_no_ema": {"reuse": "std_w128", "use_ema": False},
     # generate each window's first state and its one-step state differences instead of the states
     "std_w64_diff": {**_STD, "state_differences": True},
     "std_w64_levels3": {**_STD, "unet": {"dim": 64, "dim_mults": [1, 2, 4]}},
@@ -73,6 +77,9 @@ CHANGES = {
     "std_w96": "obs_derived_w64_standard + width 96",
     "std_w128": "obs_derived_w64_standard + width 128 (fitted on an AVX2-only EPYC beside other jobs, the "
                 "seconds those of its last 3711 steps: not comparable)",
+    "std_w128_smax5": "std_w128 sampled with churn below sigma 5 only",
+    "std_w128_steps80": "std_w128 sampled with 80 Heun steps (159 network calls) instead of 40",
+    "std_w128_no_ema": "std_w128 sampled from the raw weights instead of their EMA (decay 0.999)",
     "std_w64_diff": "obs_derived_w64_standard + one-step state differences generated instead of states "
                     "(fitted on an AVX2-only EPYC beside other jobs: its seconds are not comparable)",
     "std_w64_levels3": "obs_derived_w64_standard + a third level (1, 2, 4)",
@@ -106,6 +113,7 @@ def variant_config(name: str) -> tuple[DiffusionConfig, dict]:
         merged[sub] = {**BASE.get(sub, {}), **parent.get(sub, {}), **own.get(sub, {})}
     fit = {k: merged.pop(k) for k in ("fit_steps", "observations")}
     fit["reuse"], fit["model"] = reuse, merged.pop("model", None)
+    fit["use_ema"] = merged.pop("use_ema", True)
     # every variant is an override of the paper's settings (the base row), not of today's defaults
     return DiffusionConfig.paper(**merged), fit
 
@@ -174,7 +182,8 @@ def main(argv=None) -> None:
         model = TrajectoryDiffusion.load(path)
         model.config = dataclasses.replace(model.config, sampler=config.sampler)  # a variant may sample differently
         fit_seconds = json.loads(timing.read_text())["fit_seconds"]
-        reports = [realism_report(model.sample(args.windows, generator=torch.Generator().manual_seed(seed)),
+        reports = [realism_report(model.sample(args.windows, generator=torch.Generator().manual_seed(seed),
+                                               use_ema=fit["use_ema"]),
                                   reference, simulator=simulator) for seed in SEEDS]
         headlines = [r.headline() for r in reports]
         mean = {k: sum(h[k] for h in headlines) / len(headlines) for k in headlines[0] if headlines[0][k] is not None}
