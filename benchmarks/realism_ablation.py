@@ -250,13 +250,9 @@ def width_scaling(results: dict, targets=(0.15, 0.10)) -> dict | None:
 
 
 def naive_predictors(reference) -> dict:
-    """The one-step state error (data std) of two guesses, for scale: "the state stays where it is"
-    (``s_{t+1} = s_t``) and "an unrelated state" (``s_{t+1}`` of another held-out window)."""
-    w = reference.held_out_windows
-    state, nxt, std = w["state"].double(), w["next", "state"].double(), reference.state_std.double()
-    shuffled = nxt[torch.roll(torch.arange(nxt.shape[0]), nxt.shape[0] // 2)]
-    rms = lambda e: float((e / std).pow(2).mean().sqrt())  # noqa: E731
-    return {"state_stays": rms(nxt - state), "unrelated_state": rms(nxt - shuffled)}
+    """The one-step state error (data std) of "the state stays where it is" and "an unrelated state" on
+    the held-out windows, for scale (the reference's own :meth:`~RealismReference.naive_errors`)."""
+    return reference.naive_errors(~reference.state_constant)
 
 
 COLUMNS = [("state_error", "state error (std)", "{:.3f}"), ("reward_error_rel", "reward error / reward std", "{:.3f}"),

@@ -189,8 +189,8 @@ class TrajectoryDiffusion(torch.nn.Module):
         seen = z
         if self.coords is not None and not bool(self.coords.fitted):  # differences never cross an episode
             stride = max(1, starts.numel() // DIFFERENCE_FIT_WINDOWS)
-            self.coords.fit(gather_windows(z, starts.to(z.device)[::stride], h))
-            seen = self.coords(gather_windows(z, starts.to(z.device)[::stride], h))
+            windows = gather_windows(z, starts.to(z.device)[::stride], h)
+            seen = self.coords.fit(windows)(windows)
         if first and self.config.sigma_data is None:  # sigma_data: the std of what the network sees
             sd = float(seen.std())
             self.denoiser.sigma_data.fill_(sd if sd > 1e-3 else 1.0)
