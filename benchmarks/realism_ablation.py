@@ -62,7 +62,7 @@ VARIANTS: dict[str, dict] = {
     "std_w64_8k_cosine": {**_STD, "fit_steps": 8000, "lr_schedule": "cosine"},
     "std_w64_8k_cosine_smax5": {"reuse": "std_w64_8k_cosine", "sampler": {"S_max": 5.0}},
     # the shipped default: the model mamujoco_fit_diffusion.py fits with no flags (read from its path)
-    "default": {**_STD, "model": "runs/mamujoco/diffusion/{dataset}.pt", "fit_steps": 8000, "lr_schedule": "cosine",
+    "default": {**_STD, "model": "runs/mamujoco/2halfcheetah/diffusion/{dataset}.pt", "fit_steps": 8000, "lr_schedule": "cosine",
                 "loss": {"P_mean": -0.5}, "sampler": {"S_max": 5.0}},
 }
 

@@ -1,6 +1,6 @@
 """Evaluate a trained MaMuJoCo run with its hidden state carried, and with its GRU context cut.
 
-    python examples/mamujoco_eval_context.py --run runs/mamujoco/Replay/maddpg_bc-none/seed0
+    python examples/mamujoco_eval_context.py --run runs/mamujoco/2halfcheetah/Replay/maddpg_bc-none/seed0
     python examples/mamujoco_eval_context.py --run ... --contexts 1 20 --episodes 10 --out eval_context.json
 
 Loads ``<run>/checkpoint.pt`` (written by ``examples/mamujoco_train.py``) and plays the run's own

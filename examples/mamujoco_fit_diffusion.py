@@ -2,7 +2,7 @@
 
     python examples/mamujoco_fit_diffusion.py --dataset Replay --diffusion-fit-steps 5000
 
-Writes ``<out-dir>/diffusion/<dataset>.pt`` (or ``--diffusion-path``) and a ``.json`` beside it with
+Writes ``<out-dir>/<scenario>/diffusion/<dataset>.pt`` (or ``--diffusion-path``) and a ``.json`` beside it with
 the fit steps and seconds; an interrupted fit resumes from the checkpoint when re-run, a finished one
 is left as it is. Flags are the fields of ``MaMuJoCoTrainConfig`` (only the diffusion ones matter).
 """

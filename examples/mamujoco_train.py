@@ -4,14 +4,16 @@
     python examples/mamujoco_train.py --dataset Replay --method diffusion       # + unguided synthetic data
     python examples/mamujoco_train.py --dataset Replay --method coda            # + policy-guided data (CODA)
     python examples/mamujoco_train.py --dataset Good --learner bc               # the BC-only arm
-    python examples/mamujoco_train.py --updates 200 --eval-every 100 --eval-episodes 1   # smoke run
+    python examples/mamujoco_train.py --updates 200 --eval-every 100 --eval-episodes 1 --final-eval-episodes 1   # smoke run
 
 Every flag is a field of ``MaMuJoCoTrainConfig`` (``torchrl_coda.train.mamujoco``). The run folder
-``<out-dir>/<dataset>/<learner>-<method>/seed<k>`` gets ``summary.json`` (config, logged scalars,
-evaluations, generation rounds, timings), ``curve.png``, TorchRL CSV logs and ``checkpoint.pt``;
-re-running the same command resumes an interrupted run and returns at once for a finished one.
-``diffusion`` and ``coda`` read the diffusion model from ``--diffusion-path`` (default
-``<out-dir>/diffusion/<dataset>.pt``) and fit it there first when it is absent.
+``<out-dir>/<scenario>/<dataset>/<arm>/seed<k>`` gets ``summary.json`` (config, logged scalars,
+evaluations with every episode's return, generation rounds, timings), ``curve.png``, TorchRL CSV logs
+and ``checkpoint.pt``; the last evaluation plays ``--final-eval-episodes`` (100) episodes, the others
+``--eval-episodes`` (10). Re-running the same command resumes an interrupted run and returns at once
+for a finished one; a folder written by another configuration or commit is refused with one line
+naming the difference. ``diffusion`` and ``coda`` read the diffusion model from ``--diffusion-path``
+(default ``<out-dir>/<scenario>/diffusion/<dataset>.pt``) and fit it there first when it is absent.
 """
 
 from __future__ import annotations

@@ -131,11 +131,12 @@ def tiny_mamujoco_vault(root) -> str:
 
 def tiny_train_config(vault: str, tmp_path, /, **kw):
     """A :class:`MaMuJoCoTrainConfig` of seconds on :func:`tiny_mamujoco_vault`: 6 updates of batch 4,
-    windows of 5, a checkpoint every 3 updates, a 5-step diffusion fit of width 8; ``kw`` overrides."""
+    windows of 5, a checkpoint every 3 updates, evaluations of 1 episode (2 at the end), a 5-step diffusion
+    fit of width 8; ``kw`` overrides."""
     from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig
 
     base = dict(vault=vault, dataset="Tiny", updates=6, batch_size=4, seq_len=5, eval_every=6,
-                eval_episodes=1, env_max_steps=20, log_every=2, checkpoint_every=3, out_dir=str(tmp_path / "runs"),
+                eval_episodes=1, final_eval_episodes=2, env_max_steps=20, log_every=2, checkpoint_every=3, out_dir=str(tmp_path / "runs"),
                 diffusion_fit_steps=5, sampler_steps=3, pool_size=8, refresh_every=3, guidance_scale="auto",
                 diffusion_width=8, diffusion_held_out_episodes=1, diffusion_realism_every=2, diffusion_realism_windows=4)
     base.update(kw)

@@ -67,7 +67,7 @@ def runs(tmp_path):
 
 def test_lambda_arms_are_summarised_apart_with_paired_differences(runs):
     summary = summarise(collect_runs(runs), q_reference=False)
-    methods = summary["Replay"]["methods"]
+    methods = summary["2halfcheetah/Replay"]["methods"]
     assert set(methods) == {"maddpg_bc-none", "maddpg_bc-diffusion", "maddpg_bc-coda-auto", "maddpg_bc-coda-0.6"}
     assert methods["maddpg_bc-diffusion"]["diagnostics"]["chosen_guidance_scales"] == []
     assert methods["maddpg_bc-coda-auto"]["mean"] == pytest.approx(112.0)
@@ -75,7 +75,7 @@ def test_lambda_arms_are_summarised_apart_with_paired_differences(runs):
     assert methods["maddpg_bc-coda-auto"]["label"] == arm_label("maddpg_bc-coda-auto") == "+ CODA (λ auto)"
     d = methods["maddpg_bc-coda-auto"]["diagnostics"]
     assert d["pool_realism"]["state_error"] == pytest.approx(0.25) and d["chosen_guidance_scales"] == [1.0, 3.0] * 3
-    paired = {(p["a"], p["b"]): p for p in summary["Replay"]["paired"]}
+    paired = {(p["a"], p["b"]): p for p in summary["2halfcheetah/Replay"]["paired"]}
     assert set(paired) == {("maddpg_bc-coda-auto", "maddpg_bc-none"), ("maddpg_bc-coda-auto", "maddpg_bc-coda-0.6"),
                            ("maddpg_bc-diffusion", "maddpg_bc-none"), ("maddpg_bc-coda-auto", "maddpg_bc-diffusion"),
                            ("maddpg_bc-coda-0.6", "maddpg_bc-none")}
@@ -83,7 +83,7 @@ def test_lambda_arms_are_summarised_apart_with_paired_differences(runs):
     auto_none = paired[("maddpg_bc-coda-auto", "maddpg_bc-none")]
     assert auto_none["differences"] == [10.0, 11.0, 12.0] and auto_none["n"] == 3
     assert auto_none["ci_low"] == pytest.approx(11.0 - 4.3027 * 1 / math.sqrt(3), abs=1e-3)
-    t = summary["Replay"]["time"]
+    t = summary["2halfcheetah/Replay"]["time"]
     assert t["runs"] == 12 and t["run_hours"] == pytest.approx(12 * 113.0 / 3600)
     assert "+ CODA (λ auto) − MADDPG+BC | 3 | 11.0 ± 0.6 |" in paired_table(summary)
     table = realism_table(summary)
@@ -91,7 +91,7 @@ def test_lambda_arms_are_summarised_apart_with_paired_differences(runs):
     d06 = methods["maddpg_bc-coda-0.6"]["diagnostics"]
     assert d06["pool_logp"] == pytest.approx(-5.5) and d06["fresh_pool_logp"] == pytest.approx(-2.0)
     assert d06["stale_minus_fresh_logp"] == pytest.approx(-1.0) and d06["stale_above_fresh_fraction"] == 0.0
-    assert ("| Replay | + CODA (λ = 0.6) | 90.0 ± 0.0 | 0.6 | 0.200 | 0.100 | 0.000 | -2.000 / -3.000 | "
+    assert ("| 2halfcheetah/Replay | + CODA (λ = 0.6) | 90.0 ± 0.0 | 0.6 | 0.200 | 0.100 | 0.000 | -2.000 / -3.000 | "
             "-1.0000 (0%) | 25% |") in table
     assert "1–3 (median 3)" in table  # the adaptive arm's λ over its refreshes
 

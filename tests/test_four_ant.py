@@ -85,7 +85,7 @@ def test_windows_never_cross_an_episode_end(vault, tmp_path):
 
 def _run_cfg(root, tmp_path, **kw):
     base = dict(vault=str(root), dataset="Replay", scenario="4ant", updates=300, batch_size=4, seq_len=5,
-                eval_every=300, eval_episodes=1, env_max_steps=20, log_every=100, checkpoint_every=300,
+                eval_every=300, eval_episodes=1, final_eval_episodes=1, env_max_steps=20, log_every=100, checkpoint_every=300,
                 out_dir=str(tmp_path / "runs"), diffusion_fit_steps=4, diffusion_width=8, diffusion_batch_size=16,
                 diffusion_held_out_episodes=1, diffusion_realism_every=2, diffusion_realism_windows=4,
                 sampler_steps=3, pool_size=8, refresh_every=150, method="coda", guidance_scale="0.6")

@@ -39,7 +39,7 @@ def test_each_method_smoke_run(tiny_vault, tmp_path, method, learner):
     folder = run_dir(cfg)
     assert s["finished"] and (folder / "curve.png").exists() and (folder / "csv").exists()
     assert json.loads((folder / "summary.json").read_text())["final_return"] == s["final_return"]
-    assert len(s["final_returns"]) == 1 and math.isfinite(s["final_return"])
+    assert len(s["final_returns"]) == 2 and math.isfinite(s["final_return"])  # final_eval_episodes, not 1
     assert [h["step"] for h in s["history"]] == [2, 4, 6]
     if learner == "maddpg_bc":
         assert all(math.isfinite(h["loss_qvalue"]) for h in s["history"])
@@ -181,10 +181,10 @@ def test_summary_mean_and_standard_error_on_hand_made_logs(tmp_path):
     m, se = mean_se([100.0, 200.0, 600.0])
     assert m == pytest.approx(300.0) and se == pytest.approx(math.sqrt(70000.0 / 3))  # std 264.58 / sqrt(3)
     summary = summarise(collect_runs(tmp_path))
-    g = summary["Replay"]["methods"]["maddpg_bc-none"]
+    g = summary["2halfcheetah/Replay"]["methods"]["maddpg_bc-none"]
     assert g["mean"] == pytest.approx(300.0) and g["se"] == pytest.approx(152.7525, rel=1e-5)
     assert [c["step"] for c in g["curve"]] == [5, 10] and g["curve"][0]["mean"] == pytest.approx(150.0)
-    assert math.isnan(summary["Replay"]["methods"]["maddpg_bc-coda-0.6"]["se"])  # its λ names the arm
+    assert math.isnan(summary["2halfcheetah/Replay"]["methods"]["maddpg_bc-coda-0.6"]["se"])  # its λ names the arm
     table = markdown_table(summary)
     assert "300.0 ± 152.8 (n=3)" in table and "50.0 (n=1)" in table
 
@@ -199,14 +199,14 @@ def test_summary_at_an_update_failed_episodes_and_critic_curve(tmp_path):
     _fake_run(tmp_path, "Replay", "bc", "none", 0, 40.0, [(5, 40.0)])
     runs = collect_runs(tmp_path)
     at10 = summarise(runs, at=10, q_reference=False)
-    g = at10["Replay"]["methods"]["maddpg_bc-none"]
+    g = at10["2halfcheetah/Replay"]["methods"]["maddpg_bc-none"]
     assert g["final_returns"] == [100.0, 300.0] and g["mean"] == pytest.approx(200.0)
-    assert at10["_left_out"] == {"Replay/bc-none": 1}  # no evaluation at update 10
+    assert at10["_left_out"] == {"2halfcheetah/Replay/bc-none": 1}  # no evaluation at update 10
     assert [c["step"] for c in g["curve"]] == [10]  # later evaluations cut
     # critic curve: mean over seeds at every 500th update, cut at update 10 -> nothing after 10
     assert g["critic_curve"] == []
     last = summarise(runs, q_reference=False)
-    g = last["Replay"]["methods"]["maddpg_bc-none"]
+    g = last["2halfcheetah/Replay"]["methods"]["maddpg_bc-none"]
     assert g["mean"] == pytest.approx(800.0)
     assert [(c["step"], c["q_data"], c["q_policy"]) for c in g["critic_curve"]] == [
         (500, 1000.0, 999.0), (1000, 2000.0, 1999.0), (1500, 3000.0, 2999.0)]
@@ -219,15 +219,15 @@ def test_failed_episodes_counted_against_the_dataset_mean(tmp_path):
     vault = tmp_path / "v.vlt"
     vault.mkdir()
     (vault / "Replay.json").write_text(json.dumps({"return_mean": 1000.0}))
-    _fake_run(tmp_path / "runs", "Replay", "maddpg_bc", "none", 0, 0.0, [(10, 0.0)], returns=[[100.0, 499.0, 501.0, 900.0]])
+    _fake_run(tmp_path / "runs", "Replay", "maddpg_bc", "none", 0, 0.0, [(10, 0.0)], returns=[[99.0, 100.0, 501.0, 900.0]])
     s = json.loads((tmp_path / "runs/Replay/maddpg_bc-none/seed0/summary.json").read_text())
     s["config"]["vault"] = str(vault)
     (tmp_path / "runs/Replay/maddpg_bc-none/seed0/summary.json").write_text(json.dumps(s))
     summary = summarise(collect_runs(tmp_path / "runs"), q_reference=False)
-    d = summary["Replay"]["methods"]["maddpg_bc-none"]["diagnostics"]
-    assert d["failed_episode_fraction"] == pytest.approx(0.5)  # 100 and 499 are below 500
+    d = summary["2halfcheetah/Replay"]["methods"]["maddpg_bc-none"]["diagnostics"]
+    assert d["failed_episode_fraction"] == pytest.approx(0.25)  # only 99 is below 10 % of 1000 (100 is not)
     assert d["median_episode_return"] == 501.0
-    assert "0.0 (n=1, 0 %)" in markdown_table(summary, fractions=True)
+    assert "0.0 (n=1, 0 %, 25 % failed)" in markdown_table(summary, fractions=True)
 
 
 def test_discounted_return_to_go_reference_values():

@@ -34,7 +34,7 @@ from torchrl_coda.train.mamujoco.sweep_ray import check_address, connect  # noqa
 REPO = Path(__file__).resolve().parents[1]
 SWEEP = REPO / "examples" / "mamujoco_sweep.py"
 #: the tiny run of tests/test_mamujoco_train.py, as run flags of the sweep
-TINY = dict(updates=6, batch_size=4, seq_len=5, eval_every=6, eval_episodes=1, env_max_steps=20, log_every=2,
+TINY = dict(updates=6, batch_size=4, seq_len=5, eval_every=6, eval_episodes=1, final_eval_episodes=1, env_max_steps=20, log_every=2,
             checkpoint_every=3, diffusion_fit_steps=5, sampler_steps=3, pool_size=8, refresh_every=3,
             diffusion_width=8, diffusion_held_out_episodes=1, diffusion_realism_every=2, diffusion_realism_windows=4)
 

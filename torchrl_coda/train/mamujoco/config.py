@@ -2,7 +2,7 @@
 
 :class:`MaMuJoCoTrainConfig` names one (dataset, method, learner, seed) run of
 :func:`~torchrl_coda.train.mamujoco.train_mamujoco` and validates its fields; :func:`arm_name` and
-:func:`run_dir` place the run in ``<out_dir>/<dataset>/<arm>/seed<k>``.
+:func:`run_dir` place the run in ``<out_dir>/<scenario>/<dataset>/<arm>/seed<k>``.
 """
 
 from __future__ import annotations
@@ -48,14 +48,20 @@ class MaMuJoCoTrainConfig:
         eval_episodes: episodes per evaluation (paper: 10).
         eval_seed: seed of the first evaluation episode (episode k uses ``eval_seed + k``; the same
             episodes at every evaluation and for every run).
+        final_eval_episodes: episodes of the evaluation at the last update (default 100, seeds
+            ``eval_seed + k`` as above: its first ``eval_episodes`` are the intermediate evaluations'
+            episodes, and every arm and seed plays the same ones), enough to resolve a few per cent
+            between arms; every episode's return is in the run's summary. ``eval_episodes=0`` turns
+            every evaluation off, this one included; ``final_eval_episodes=0`` plays ``eval_episodes`` at the end too.
         env_max_steps: evaluation episode length (the task's time limit: 1000).
         log_every: updates between logged training scalars.
         checkpoint_every: updates between checkpoints.
         seed: seed of the networks' initialisation, of batch sampling and of generation.
         device: learner and diffusion device (``"cpu"``, ``"cuda"``, ``"auto"``).
         threads: torch intra-op threads of this run.
-        out_dir: root of the run folders (``<out_dir>/<dataset>/<arm>/seed<k>``, :func:`arm_name`).
-        diffusion_path: the fitted model (default ``<out_dir>/diffusion/<dataset>.pt``).
+        out_dir: root of the run folders (``<out_dir>/<scenario>/<dataset>/<arm>/seed<k>``, :func:`run_dir`:
+            4Ant Replay and 2HalfCheetah Replay are different datasets).
+        diffusion_path: the fitted model (default ``<out_dir>/<scenario>/diffusion/<dataset>.pt``).
         diffusion_fit_steps: fit steps when the model has to be fitted (default
             :data:`~torchrl_coda.diffusion.fitting.DEFAULT_FIT_STEPS`, 8000, the realism ablation's
             choice, ``docs/realism.md``; the paper's "10,000 training epochs" on a GPU).
@@ -108,6 +114,7 @@ class MaMuJoCoTrainConfig:
     eval_every: int = 5000
     eval_episodes: int = 10
     eval_seed: int = 10_000
+    final_eval_episodes: int = 100
     env_max_steps: int = 1000
     log_every: int = 100
     checkpoint_every: int = 1000
@@ -158,8 +165,9 @@ class MaMuJoCoTrainConfig:
         for name in ("diffusion_held_out_episodes", "diffusion_realism_every", "diffusion_realism_windows"):
             if int(getattr(self, name)) < 0:
                 raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
-        if self.eval_episodes < 0:
-            raise ValueError(f"eval_episodes must be >= 0, got {self.eval_episodes}")
+        for name in ("eval_episodes", "final_eval_episodes"):
+            if int(getattr(self, name)) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.ratio <= 1.0:
             raise ValueError(f"ratio must be in [0, 1], got {self.ratio}")
         if self.sampling_precision not in SAMPLING_PRECISIONS:
@@ -178,7 +186,10 @@ class MaMuJoCoTrainConfig:
         return arm_name(self.learner, self.method, self.guidance_scale)
 
     def model_path(self) -> Path:
-        return Path(self.diffusion_path) if self.diffusion_path else Path(self.out_dir) / "diffusion" / f"{self.dataset}.pt"
+        """``diffusion_path``, or ``<out_dir>/<scenario>/diffusion/<dataset>.pt``: one model per dataset of a scenario."""
+        if self.diffusion_path:
+            return Path(self.diffusion_path)
+        return Path(self.out_dir) / self.scenario / "diffusion" / f"{self.dataset}.pt"
 
 
 def arm_name(learner: str, method: str, guidance_scale: str | float = "0.6") -> str:
@@ -191,5 +202,6 @@ def arm_name(learner: str, method: str, guidance_scale: str | float = "0.6") -> 
 
 
 def run_dir(cfg: MaMuJoCoTrainConfig) -> Path:
-    """``<out_dir>/<dataset>/<arm>/seed<k>`` (the arm: :func:`arm_name`)."""
-    return Path(cfg.out_dir) / cfg.dataset / cfg.name / f"seed{cfg.seed}"
+    """``<out_dir>/<scenario>/<dataset>/<arm>/seed<k>`` (the arm: :func:`arm_name`). The scenario keys the
+    folder because a vault's dataset names repeat across scenarios (4Ant Replay is not 2HalfCheetah Replay)."""
+    return Path(cfg.out_dir) / cfg.scenario / cfg.dataset / cfg.name / f"seed{cfg.seed}"

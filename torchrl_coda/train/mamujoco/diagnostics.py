@@ -9,7 +9,7 @@ situation of a training window (``k = L``). ``k = 1`` gives a memoryless policy.
 of the carried and the context-limited policy on the same episodes separates "the recurrent state
 drifts out of distribution" from "the policy itself fails in some states".
 
-    python examples/mamujoco_eval_context.py --run runs/mamujoco/Replay/maddpg_bc-none/seed0
+    python examples/mamujoco_eval_context.py --run runs/mamujoco/2halfcheetah/Replay/maddpg_bc-none/seed0
 """
 
 from __future__ import annotations

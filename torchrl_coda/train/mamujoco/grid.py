@@ -21,6 +21,7 @@ from pathlib import Path
 
 from torchrl_coda.checkpoint import checkpoint_exists
 from torchrl_coda.train.mamujoco.config import MaMuJoCoTrainConfig, run_dir
+from torchrl_coda.train.mamujoco.identity import check_same_run
 
 __all__ = ["grid_configs", "run_status", "train_command", "fit_command", "fits_needed", "grid_commands",
            "fit_log", "run_log", "command_env", "run_logged"]
@@ -64,7 +65,12 @@ def grid_configs(
 
 
 def run_status(cfg: MaMuJoCoTrainConfig) -> str:
-    """``"finished"``, ``"interrupted"`` (a checkpoint or its previous, no summary) or ``"new"``."""
+    """``"finished"``, ``"interrupted"`` (a checkpoint or its previous, no summary) or ``"new"``.
+
+    Raises:
+        ValueError: the folder holds a finished run of another configuration or commit (one line naming
+            the differences, :func:`~torchrl_coda.train.mamujoco.identity.check_same_run`).
+    """
     folder = run_dir(cfg)
     summary = folder / "summary.json"
     if summary.exists():
@@ -72,8 +78,10 @@ def run_status(cfg: MaMuJoCoTrainConfig) -> str:
             s = json.loads(summary.read_text())
         except json.JSONDecodeError:
             s = {}
-        if s.get("finished") and s.get("config", {}).get("updates") == cfg.updates:
-            return "finished"
+        if s.get("finished"):
+            check_same_run(s["config"], s.get("code"), cfg, folder, "a finished run")
+            if s["config"].get("updates") == cfg.updates:
+                return "finished"
     return "interrupted" if checkpoint_exists(folder / "checkpoint.pt") else "new"
 
 

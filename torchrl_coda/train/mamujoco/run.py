@@ -33,7 +33,6 @@ from __future__ import annotations
 import dataclasses
 import os
 import signal
-import subprocess
 import time
 from pathlib import Path
 
@@ -74,6 +73,7 @@ from torchrl_coda.train.mamujoco.diffusion import (  # noqa: F401 (diffusion_con
     unguided_state_error,
 )
 from torchrl_coda.train.mamujoco.env import check_data_against_env, evaluate_actor, load_windows, make_env
+from torchrl_coda.train.mamujoco.identity import check_same_run, code_version
 from torchrl_coda.utils import resolve_device
 
 __all__ = [
@@ -154,6 +154,7 @@ class _Run:
         return {
             "format": CHECKPOINT_FORMAT,
             "config": dataclasses.asdict(self.cfg),
+            "code": code_version(),
             "step": self.step,
             "loss": self.loss.state_dict(),
             "opt_actor": self.opt_actor.state_dict(),
@@ -166,13 +167,10 @@ class _Run:
             "seconds": self.seconds,
         }
 
-    def load_state_dict(self, state: dict) -> None:
-        saved = {k: v for k, v in state["config"].items() if k not in ("updates", "device", "threads")}
-        now = {k: v for k, v in dataclasses.asdict(self.cfg).items() if k in saved}
-        if saved != now:
-            diff = sorted(k for k in saved if saved[k] != now.get(k))
-            raise ValueError(f"the checkpoint was written by another configuration (fields {diff} differ); "
-                             "use another out_dir or delete the run folder")
+    def load_state_dict(self, state: dict, folder=None) -> None:
+        # the recorded fields only: a checkpoint from before a field existed resumes under the command's value
+        check_same_run(state["config"], state.get("code"), self.cfg, folder or run_dir(self.cfg), "a checkpoint",
+                       strict=False)
         self.step = int(state["step"])
         self.loss.load_state_dict(state["loss"])
         self.opt_actor.load_state_dict(state["opt_actor"])
@@ -236,11 +234,12 @@ class _Run:
         windows = self.data.storage.get(idx.reshape(-1)).reshape(idx.shape)
         return self._pool_log_likelihood(windows)
 
-    def evaluate(self) -> dict:
+    def evaluate(self, episodes: int) -> dict:
+        """``episodes`` deterministic episodes, episode k seeded ``eval_seed + k`` (the same for every arm)."""
         t0 = time.perf_counter()
         env = make_env(self.cfg, seed=self.cfg.eval_seed)  # the same episodes at every evaluation
         env.append_transform(self.actor.make_tensordict_primer())
-        returns = evaluate_actor(self.actor, env, self.cfg.eval_episodes)
+        returns = evaluate_actor(self.actor, env, episodes)
         env.close()
         seconds = time.perf_counter() - t0
         self.seconds["eval"] += seconds
@@ -269,7 +268,8 @@ def train_mamujoco(cfg: MaMuJoCoTrainConfig, progress: bool = True) -> dict:
     :class:`~torchrl_coda.checkpoint.CheckpointFallbackWarning` names its step).
 
     Raises:
-        ValueError: the checkpoint was written by another configuration, or neither checkpoint can
+        ValueError: the folder's finished run or checkpoint is of another configuration or commit
+            (:func:`~torchrl_coda.train.mamujoco.identity.check_same_run`), or neither checkpoint can
             be read (one line naming both files).
     """
     from torchrl.record.loggers import CSVLogger
@@ -278,14 +278,17 @@ def train_mamujoco(cfg: MaMuJoCoTrainConfig, progress: bool = True) -> dict:
     folder = run_dir(cfg)
     summary_path, ckpt_path = folder / "summary.json", folder / "checkpoint.pt"
     summary = read_json_or_none(summary_path, "the run's summary is rebuilt from its checkpoint")
-    if summary is not None and summary.get("finished") and summary["config"]["updates"] == cfg.updates:
-        return summary
+    if summary is not None and summary.get("finished"):
+        # finished means finished *as asked*: same config, evaluation settings and commit, or a one-line error
+        check_same_run(summary["config"], summary.get("code"), cfg, folder, "a finished run")
+        if summary["config"]["updates"] == cfg.updates:
+            return summary
     folder.mkdir(parents=True, exist_ok=True)
     t_setup = time.perf_counter()
     run = _Run(cfg)
     resumed_from = None
     if checkpoint_exists(ckpt_path):
-        run.load_state_dict(load_latest_or_previous(ckpt_path, unit="updates")[0])
+        run.load_state_dict(load_latest_or_previous(ckpt_path, unit="updates")[0], folder)
         resumed_from = run.step
     saved_at = resumed_from
     t_setup = time.perf_counter() - t_setup
@@ -305,8 +308,9 @@ def train_mamujoco(cfg: MaMuJoCoTrainConfig, progress: bool = True) -> dict:
                     if k != "step":
                         logger.log_scalar(k, v, step=run.step)
                 bar.set_postfix(q=f"{row.get('q_data', float('nan')):.1f}", bc=f"{row.get('bc_loss', 0):.3f}")
-            if cfg.eval_episodes and (run.step % cfg.eval_every == 0 or run.step == cfg.updates):
-                entry = run.evaluate()
+            last = run.step == cfg.updates  # the final evaluation plays final_eval_episodes, the others eval_episodes
+            if cfg.eval_episodes and (last or run.step % cfg.eval_every == 0):
+                entry = run.evaluate((cfg.final_eval_episodes or cfg.eval_episodes) if last else cfg.eval_episodes)
                 logger.log_scalar("eval_return", entry["mean"], step=run.step)
                 bar.write(f"[{cfg.dataset} {cfg.name} seed {cfg.seed}] update {run.step}: "
                           f"eval return {entry['mean']:.1f}")
@@ -329,19 +333,6 @@ def train_mamujoco(cfg: MaMuJoCoTrainConfig, progress: bool = True) -> dict:
     atomic_write_json(summary_path, summary)
     _plot(run, folder / "curve.png")
     return summary
-
-
-def code_version() -> dict:
-    """The git commit of the package's checkout and whether its tracked files differ from it
-    (``{"commit": None}`` outside a git checkout): every arm of a comparison should name one commit."""
-    root = Path(__file__).resolve().parents[3]
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root, capture_output=True,
-                               text=True, check=True).stdout.strip() != ""
-    except (OSError, subprocess.CalledProcessError):
-        return {"commit": None, "dirty": None}
-    return {"commit": commit, "dirty": dirty}
 
 
 def _summary(run: _Run, resumed_from, t_setup: float) -> dict:

@@ -8,7 +8,8 @@ last evaluation or at a given update (``at=``, e.g. to compare 10k-update runs w
 20k-update runs). The learner diagnostics sit beside them: the critic's mean ``Q`` on dataset and on
 policy actions over training against the dataset's Monte-Carlo discounted return-to-go (what a
 converged critic of the behaviour data would give), and the fraction of evaluation episodes that
-fail (return below half the dataset mean). Runs are grouped by arm (learner, method and, for CODA, the
+fail (return below 10 % of the dataset mean). Runs are grouped by scenario and dataset
+(``"2halfcheetah/Replay"``: :func:`group_of`), then by arm (learner, method and, for CODA, the
 guidance scale), and :func:`paired_differences` compares arms over matched seeds.
 ``train/mamujoco/summary_tables.py`` renders the result as Markdown, ``train/mamujoco/summary_plots.py`` as figures.
 """
@@ -26,10 +27,10 @@ from torchrl_coda.train.mamujoco.config import arm_name
 from torchrl_coda.train.mamujoco.paired import paired_difference, seeds_to_finals
 
 __all__ = ["collect_runs", "mean_se", "dataset_mean_return", "discounted_return_to_go", "dataset_q_reference", "summarise",
-           "paired_differences", "arm_of", "arm_label", "arms_present", "datasets_of"]
+           "paired_differences", "arm_of", "arm_label", "arms_present", "datasets_of", "group_of", "scenario_of"]
 
 GAMMA = 0.99  # MADDPGBCConfig.gamma: the discount of the critic the Monte-Carlo reference is compared with
-FAILED_FRACTION = 0.5  # an evaluation episode "fails" below this fraction of the dataset mean return
+FAILED_FRACTION = 0.1  # an evaluation episode "fails" below this fraction of the dataset mean return (a stall)
 
 ARM_ORDER = ("maddpg_bc-none", "maddpg_bc-diffusion", "maddpg_bc-coda-auto", "maddpg_bc-coda-0.6", "bc-none")
 COLOURS = {"maddpg_bc-none": "tab:green", "maddpg_bc-diffusion": "tab:orange", "maddpg_bc-coda-auto": "tab:blue",
@@ -63,10 +64,22 @@ def arm_label(arm: str) -> str:
     return label
 
 
+def scenario_of(run: dict) -> str:
+    """A run's scenario (runs recorded before the field existed were 2HalfCheetah)."""
+    return run.get("config", {}).get("scenario", "2halfcheetah")
+
+
+def group_of(run: dict) -> str:
+    """``"<scenario>/<dataset>"``: the summary's group (dataset names repeat across scenarios)."""
+    return f"{scenario_of(run)}/{run['dataset']}"
+
+
 def collect_runs(root: str | Path) -> list[dict]:
-    """Every finished run's summary under ``root`` (``<root>/<dataset>/<arm>/seed<k>/summary.json``)."""
+    """Every finished run's summary under ``root`` (``<root>/<scenario>/<dataset>/<arm>/seed<k>/summary.json``,
+    :func:`~torchrl_coda.train.mamujoco.run_dir`; folders of the older ``<root>/<dataset>/<arm>/seed<k>``
+    layout are read too)."""
     runs = []
-    for path in sorted(Path(root).glob("*/*/seed*/summary.json")):
+    for path in sorted(Path(root).glob("**/seed*/summary.json")):
         s = read_json_or_none(path, "the run is left out (re-run it to rewrite its summary)")
         if s is not None and s.get("finished"):
             s["path"] = str(path.parent)
@@ -173,7 +186,7 @@ def _critic_curve(rs: Sequence[dict], every: int = 500) -> list[dict]:
 
 
 def summarise(runs: Sequence[dict], at: int | None = None, q_reference: bool = True) -> dict:
-    """Group runs by dataset and arm (learner, method and CODA's λ): return mean ± s.e., curves,
+    """Group runs by scenario and dataset (:func:`group_of`), then arm (learner, method and CODA's λ): return mean ± s.e., curves,
     diagnostics (with the synthetic pools' realism), and the paired differences of :data:`PAIRS`.
 
     Args:
@@ -188,15 +201,15 @@ def summarise(runs: Sequence[dict], at: int | None = None, q_reference: bool = T
         name = arm_of(r)
         final = _eval_at(r, at)
         if final is None:
-            left_out[f"{r['dataset']}/{name}"] += 1
+            left_out[f"{group_of(r)}/{name}"] += 1
             continue
-        groups[r["dataset"]][name].append({**_until(r, at), "_final": final})
+        groups[group_of(r)][name].append({**_until(r, at), "_final": final})
     out = {}
-    for ds, by_method in groups.items():
+    for group, by_method in groups.items():
         any_run = next(iter(by_method.values()))[0]
-        vault = any_run["config"]["vault"]
+        vault, ds = any_run["config"]["vault"], any_run["dataset"]
         ref = dataset_mean_return(vault, ds)
-        entry = {"dataset_mean_return": ref, "at_update": at,
+        entry = {"scenario": scenario_of(any_run), "dataset": ds, "dataset_mean_return": ref, "at_update": at,
                  "q_monte_carlo": dataset_q_reference(vault, ds) if q_reference else None, "methods": {}}
         for name, rs in sorted(by_method.items()):
             finals = [r["_final"]["mean"] for r in rs]
@@ -233,6 +246,7 @@ def summarise(runs: Sequence[dict], at: int | None = None, q_reference: bool = T
                 "seeds": [r["seed"] for r in rs],
                 "final_returns": finals,
                 "episode_returns": [r["_final"].get("returns", []) for r in rs],
+                "episodes_per_seed": sorted({len(r["_final"].get("returns", [])) for r in rs}),
                 "mean": m,
                 "se": se,
                 "fraction_of_dataset_mean": (m / ref) if ref else None,
@@ -248,7 +262,7 @@ def summarise(runs: Sequence[dict], at: int | None = None, q_reference: bool = T
             }
         entry["paired"] = paired_differences(entry["methods"], ref)
         entry["time"] = _time_of([r for rs in by_method.values() for r in rs])
-        out[ds] = entry
+        out[group] = entry
     if left_out:
         out["_left_out"] = dict(left_out)
     return out

@@ -1,0 +1,87 @@
+"""Runs that cannot collide: run folders keyed by scenario, and a folder of another config or commit refused.
+
+The issue's rule: a run counts as finished only if its recorded commit, config and evaluation
+settings match the command; anything else is a one-line error naming the difference, never a
+silent skip or resume. And the end of every run is evaluated over ``final_eval_episodes`` episodes.
+"""
+
+import json
+
+import pytest
+
+pytest.importorskip("gymnasium_robotics")
+pytest.importorskip("tensorstore")
+
+from helpers import tiny_mamujoco_vault, tiny_train_config  # noqa: E402
+from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig, run_dir, train_mamujoco  # noqa: E402
+from torchrl_coda.train.mamujoco.identity import run_differences  # noqa: E402
+from torchrl_coda.train.mamujoco.sweep import run_status  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def tiny_vault(tmp_path_factory):
+    return tiny_mamujoco_vault(tmp_path_factory.mktemp("vault"))
+
+
+def test_scenario_keys_run_folders_and_models():
+    half = MaMuJoCoTrainConfig(dataset="Replay", out_dir="runs/x")
+    ant = MaMuJoCoTrainConfig(dataset="Replay", scenario="4ant", out_dir="runs/x")
+    assert str(run_dir(half)) == "runs/x/2halfcheetah/Replay/maddpg_bc-none/seed0"
+    assert str(run_dir(ant)) == "runs/x/4ant/Replay/maddpg_bc-none/seed0"
+    assert str(half.model_path()) == "runs/x/2halfcheetah/diffusion/Replay.pt"
+    assert str(ant.model_path()) == "runs/x/4ant/diffusion/Replay.pt"
+
+
+def test_final_evaluation_plays_final_eval_episodes_and_records_each(tiny_vault, tmp_path):
+    cfg = tiny_train_config(tiny_vault, tmp_path, method="none", updates=6, eval_every=3, eval_episodes=1,
+                            final_eval_episodes=3)
+    s = train_mamujoco(cfg, progress=False)
+    assert [(e["step"], len(e["returns"])) for e in s["evals"]] == [(3, 1), (6, 3)]
+    assert s["final_returns"] == s["evals"][-1]["returns"]
+    assert len(set(s["final_returns"])) == 3  # three episodes of their own seeds (eval_seed + k), not one repeated
+    assert s["final_return"] == pytest.approx(sum(s["final_returns"]) / 3)
+
+
+def test_a_finished_run_of_another_config_or_commit_is_refused(tiny_vault, tmp_path):
+    cfg = tiny_train_config(tiny_vault, tmp_path, method="none")
+    first = train_mamujoco(cfg, progress=False)
+    assert run_status(cfg) == "finished" and train_mamujoco(cfg, progress=False)["history"] == first["history"]
+    # the same folder asked with other evaluation settings: one line naming the field, from the run and the sweep
+    other = MaMuJoCoTrainConfig(**{**cfg.__dict__, "final_eval_episodes": 5})
+    assert run_dir(other) == run_dir(cfg)
+    with pytest.raises(ValueError, match=r"final_eval_episodes \(recorded 2, asked 5\)") as err:
+        train_mamujoco(other, progress=False)
+    assert "\n" not in str(err.value)
+    with pytest.raises(ValueError, match="final_eval_episodes"):
+        run_status(other)
+    # a recorded commit that is not this checkout's
+    path = run_dir(cfg) / "summary.json"
+    s = json.loads(path.read_text())
+    s["code"] = {"commit": "0123456789abcdef0123", "dirty": False}
+    path.write_text(json.dumps(s))
+    if run_differences(s["config"], None, cfg) == [] and first["code"]["commit"]:  # inside a git checkout
+        with pytest.raises(ValueError, match=r"commit \(recorded 0123456789ab, this checkout"):
+            train_mamujoco(cfg, progress=False)
+    # a summary recorded before a field existed did not run with it: not finished as asked
+    del s["config"]["final_eval_episodes"]
+    s["code"] = first["code"]
+    path.write_text(json.dumps(s))
+    with pytest.raises(ValueError, match=r"final_eval_episodes \(recorded '<absent>', asked 2\)"):
+        train_mamujoco(cfg, progress=False)
+
+
+def test_a_checkpoint_of_another_commit_is_not_resumed(tiny_vault, tmp_path):
+    import torch
+
+    cfg = tiny_train_config(tiny_vault, tmp_path, method="none", updates=6, checkpoint_every=3)
+    train_mamujoco(cfg, progress=False)
+    folder = run_dir(cfg)
+    (folder / "summary.json").unlink()
+    state = torch.load(folder / "checkpoint.pt", weights_only=False)
+    if not state["code"]["commit"]:
+        pytest.skip("outside a git checkout no commit is recorded")
+    state["code"] = {"commit": "f" * 40, "dirty": False}
+    torch.save(state, folder / "checkpoint.pt")
+    longer = MaMuJoCoTrainConfig(**{**cfg.__dict__, "updates": 9})  # would resume from the checkpoint
+    with pytest.raises(ValueError, match=r"holds a checkpoint of another configuration or code: commit"):
+        train_mamujoco(longer, progress=False)
