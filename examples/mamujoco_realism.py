@@ -1,8 +1,8 @@
 """How real are a model's MaMuJoCo windows? The realism report, judged by the simulator.
 
-    python examples/mamujoco_realism.py --model runs/mamujoco/diffusion/Replay.pt --out outputs/realism --check
+    python examples/mamujoco_realism.py --model runs/mamujoco/2halfcheetah/diffusion/Replay.pt --out outputs/realism --check
     python examples/mamujoco_realism.py --scenario 4ant --vault ../shared/datasets/mamujoco/4ant.vlt \
-        --model runs/mamujoco_4ant/diffusion/Replay.pt --out outputs/realism_4ant --check
+        --model runs/mamujoco_4ant/4ant/diffusion/Replay.pt --out outputs/realism_4ant --check
 
 Samples ``--windows`` unguided windows from each of ``--seeds`` and runs the realism report on them and,
 as its floor, on real windows of the held-out episodes: one-step re-simulation in MuJoCo
@@ -18,6 +18,7 @@ or dataset, or whose layout is another scenario's, is refused with the field tha
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -63,6 +64,9 @@ class RealismConfig:
         check: exit 1 when the unguided windows miss a threshold.
         out: output folder (``realism.json``, ``realism.png``).
         threads: torch intra-op threads.
+        sampler_steps: Heun steps of the sampler (0: the model's own, those it was fitted with; a run's
+            ``--sampler-steps`` is a sampling choice, so judge a model at the run's value).
+        sampler_churn_max: S_max of the sampler's churn (0: the model's own).
     """
 
     model: str = ""
@@ -78,6 +82,8 @@ class RealismConfig:
     check: bool = False
     out: str = "outputs/realism"
     threads: int = 1
+    sampler_steps: int = 0
+    sampler_churn_max: float = 0.0
 
     def __post_init__(self):
         if not self.model:
@@ -91,6 +97,9 @@ class RealismConfig:
         for name in ("windows", "guided_windows", "threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+        for name in ("sampler_steps", "sampler_churn_max"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 0 (0: the model's own), got {getattr(self, name)}")
 
 
 def main(argv=None) -> dict:
@@ -99,6 +108,10 @@ def main(argv=None) -> dict:
     torch.set_num_threads(cfg.threads)
     t0 = time.perf_counter()
     model = TrajectoryDiffusion.load(cfg.model)
+    sampler = model.config.sampler
+    sampler = dataclasses.replace(sampler, num_steps=cfg.sampler_steps or sampler.num_steps,
+                                  S_max=cfg.sampler_churn_max or sampler.S_max)
+    model.config = dataclasses.replace(model.config, sampler=sampler)
     try:
         check_model_matches(cfg, model)
     except ValueError as err:  # one line and status 2, as for any other bad flag

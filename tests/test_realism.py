@@ -192,6 +192,14 @@ def test_realism_example_writes_json_and_png_and_checks(tmp_path):
     assert result["synthetic"]["physics"]["state_error_rms"] > 0.25 and result["failures"]
     assert result["synthetic"]["windows"] == 16 and (tmp_path / "out" / "realism.png").stat().st_size > 10_000
     assert len(result["synthetic_headlines"]) == 3 and "**synthetic, mean**" in (tmp_path / "out" / "table.md").read_text()
+    assert result["model_config"]["sampler"]["num_steps"] == 3  # the model's own sampler, as fitted
+    # a run's sampler steps are a sampling choice: judged at another value, the report records it
+    more = subprocess.run(script + args[:-3] + ["--seeds", "0", "--out", str(tmp_path / "out5"), "--sampler-steps", "5"],
+                          cwd=repo, env=envvars, capture_output=True, text=True, timeout=timeout(300))
+    assert more.returncode == 0, more.stderr[-3000:]
+    five = json.loads((tmp_path / "out5" / "realism.json").read_text())
+    assert five["model_config"]["sampler"]["num_steps"] == 5 and five["model_config"]["sampler"]["S_max"] == 5.0
+    assert five["synthetic_headlines"][0]["state_error"] != result["synthetic_headlines"][0]["state_error"]
     bad = subprocess.run(script + ["--model", str(tmp_path / "absent.pt")], cwd=repo, env=envvars,
                          capture_output=True, text=True, timeout=timeout(120))
     assert bad.returncode == 2 and "no such file" in bad.stderr and "Traceback" not in bad.stderr
