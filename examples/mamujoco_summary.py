@@ -7,7 +7,8 @@ Reads every finished run under ``--out-dir`` (``--runs``: only these arms, ``--d
 datasets) and writes to ``--results``: ``table.md`` (evaluation return at update ``--at``, default
 each run's last, mean ± s.e. over seeds, beside each dataset's mean return), ``paired.md`` (paired
 differences over matched seeds with 95 % t intervals), ``realism.md`` (each synthetic arm's pool
-realism, λ and generation cost), ``bars.png`` (returns as a fraction of the dataset mean),
+realism, λ and generation cost), ``critic.md`` (the critic's on-policy value error at the final
+evaluation's first states), ``bars.png`` (returns as a fraction of the dataset mean),
 ``curves.png`` (evaluation return against updates), ``critic.png`` (mean Q on dataset and policy
 actions against updates, beside the dataset's Monte-Carlo return-to-go) and ``summary.json`` (all of
 it, per seed and per episode, with the CODA and learner diagnostics). ``--page`` also writes the
@@ -26,7 +27,7 @@ from torchrl_coda.checkpoint import atomic_write_json
 from torchrl_coda.cli import ArgumentParser, user_errors
 from torchrl_coda.train.mamujoco.summary import arm_of, collect_runs, summarise
 from torchrl_coda.train.mamujoco.summary_plots import plot_bars, plot_critic, plot_curves
-from torchrl_coda.train.mamujoco.summary_tables import markdown_table, paired_table, realism_table, results_page
+from torchrl_coda.train.mamujoco.summary_tables import critic_table, markdown_table, paired_table, realism_table, results_page
 
 FIGURES = ("bars.png", "curves.png", "critic.png")
 
@@ -59,6 +60,7 @@ def main(argv=None) -> dict:
     (out / "table.md").write_text(table + "\n")
     (out / "paired.md").write_text(paired_table(summary) + "\n")
     (out / "realism.md").write_text(realism_table(summary) + "\n")
+    (out / "critic.md").write_text(critic_table(summary) + "\n")
     plot_bars(summary, out / "bars.png")
     plot_curves(summary, out / "curves.png")
     plot_critic(summary, out / "critic.png")

@@ -15,6 +15,8 @@ pytest.importorskip("tensorstore")
 from helpers import tiny_mamujoco_vault, tiny_train_config  # noqa: E402
 from torchrl_coda.train.mamujoco import MaMuJoCoTrainConfig, run_dir, train_mamujoco  # noqa: E402
 from torchrl_coda.train.mamujoco.identity import run_differences  # noqa: E402
+from torchrl_coda.train.mamujoco.summary import collect_runs, summarise  # noqa: E402
+from torchrl_coda.train.mamujoco.summary_tables import critic_table  # noqa: E402
 from torchrl_coda.train.mamujoco.sweep import run_status  # noqa: E402
 
 
@@ -40,6 +42,38 @@ def test_final_evaluation_plays_final_eval_episodes_and_records_each(tiny_vault,
     assert s["final_returns"] == s["evals"][-1]["returns"]
     assert len(set(s["final_returns"])) == 3  # three episodes of their own seeds (eval_seed + k), not one repeated
     assert s["final_return"] == pytest.approx(sum(s["final_returns"]) / 3)
+    # the critic's on-policy value at each final episode's first step, beside its discounted return
+    final = s["evals"][-1]
+    assert len(final["critic_q0"]) == 3 and len(final["discounted_returns"]) == 3
+    assert "critic_q0" not in s["evals"][0]  # intermediate evaluations do not score the critic
+    d = summarise(collect_runs(cfg.out_dir), q_reference=False)["2halfcheetah/Tiny"]["methods"]["maddpg_bc-none"]
+    d = d["diagnostics"]
+    q, g = sum(final["critic_q0"]) / 3, sum(final["discounted_returns"]) / 3
+    assert d["on_policy_value_error"] == pytest.approx(q - g) and d["on_policy_value_error_rel"] == pytest.approx((q - g) / abs(g))
+    assert "| 2halfcheetah/Tiny | MADDPG+BC |" in critic_table({"2halfcheetah/Tiny": {"methods": {"maddpg_bc-none": {
+        "label": "MADDPG+BC", "diagnostics": d}}}})
+
+
+def test_discounted_return_of_an_episode(tiny_vault, tmp_path):
+    from torchrl_coda.modules.gru_actor import GRUActor, GRUActorConfig
+    from torchrl_coda.train.mamujoco import make_env
+    from torchrl_coda.train.mamujoco.env import evaluate_episodes
+
+    cfg = tiny_train_config(tiny_vault, tmp_path, env_max_steps=6)
+    actor = GRUActor(GRUActorConfig(2, 12, 3))
+    play = lambda gamma: evaluate_episodes(actor, _env(make_env, cfg, actor), 2, gamma=gamma)
+    undiscounted, halved = play(1.0), play(0.5)
+    assert [e["return"] for e in undiscounted] == pytest.approx([e["discounted_return"] for e in undiscounted])
+    assert [e["return"] for e in halved] == pytest.approx([e["return"] for e in undiscounted])  # same episodes
+    assert all(e["state0"].shape == (17,) and e["action0"].shape == (2, 3) for e in halved)
+    # Σ_t 0.5^t r_t: a 6-step episode's rewards are bounded, so it differs from the plain sum
+    assert any(abs(e["discounted_return"] - e["return"]) > 1e-6 for e in halved)
+
+
+def _env(make_env, cfg, actor):
+    env = make_env(cfg, seed=cfg.eval_seed)
+    env.append_transform(actor.make_tensordict_primer())
+    return env
 
 
 def test_a_finished_run_of_another_config_or_commit_is_refused(tiny_vault, tmp_path):

@@ -19,7 +19,7 @@ from torchrl_coda.envs.mamujoco import SCENARIOS, make_mamujoco_env
 from torchrl_coda.modules.gru_actor import GRUActor
 from torchrl_coda.train.mamujoco.config import MaMuJoCoTrainConfig
 
-__all__ = ["load_windows", "check_data_against_env", "make_env", "evaluate_actor"]
+__all__ = ["load_windows", "check_data_against_env", "make_env", "evaluate_actor", "evaluate_episodes"]
 
 
 def load_windows(cfg: MaMuJoCoTrainConfig) -> VaultDataset:
@@ -52,11 +52,26 @@ def make_env(cfg: MaMuJoCoTrainConfig, seed: int | None = None):
 
 
 @torch.no_grad()
-def evaluate_actor(actor: GRUActor, env, episodes: int) -> list[float]:
-    """Team return of ``episodes`` deterministic episodes (GRU state carried by the env's primer)."""
-    returns = []
+def evaluate_episodes(actor: GRUActor, env, episodes: int, gamma: float = 0.99) -> list[dict]:
+    """``episodes`` deterministic episodes (GRU state carried by the env's primer), one dict each.
+
+    Returns:
+        ``{"return", "discounted_return", "state0", "action0"}``: the team return, its discounted
+        sum ``Σ_t γ^t r_t`` (the Monte-Carlo value of the episode's first state under the actor), and the
+        first step's global state ``[S]`` and joint action ``[N, A]`` (what a critic scores as
+        ``Q(s_0, π(s_0))``).
+    """
+    out = []
     with set_exploration_type(ExplorationType.DETERMINISTIC), set_recurrent_mode(False):
         for _ in range(episodes):
             ro = env.rollout(10_000, actor, break_when_any_done=True)
-            returns.append(float(ro["next", "agent", "reward"][..., 0, 0].sum()))
-    return returns
+            reward = ro["next", "agent", "reward"][..., 0, 0].double()
+            discount = gamma ** torch.arange(reward.shape[0], dtype=torch.float64)
+            out.append({"return": float(reward.sum()), "discounted_return": float((discount * reward).sum()),
+                        "state0": ro["state"][0].float(), "action0": ro["agent", "action"][0].float()})
+    return out
+
+
+def evaluate_actor(actor: GRUActor, env, episodes: int) -> list[float]:
+    """Team return of ``episodes`` deterministic episodes (:func:`evaluate_episodes`)."""
+    return [e["return"] for e in evaluate_episodes(actor, env, episodes)]

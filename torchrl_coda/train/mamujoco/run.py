@@ -72,7 +72,7 @@ from torchrl_coda.train.mamujoco.diffusion import (  # noqa: F401 (diffusion_con
     realism_judge,
     unguided_state_error,
 )
-from torchrl_coda.train.mamujoco.env import check_data_against_env, evaluate_actor, load_windows, make_env
+from torchrl_coda.train.mamujoco.env import check_data_against_env, evaluate_actor, evaluate_episodes, load_windows, make_env
 from torchrl_coda.train.mamujoco.identity import check_same_run, code_version
 from torchrl_coda.utils import resolve_device
 
@@ -234,16 +234,31 @@ class _Run:
         windows = self.data.storage.get(idx.reshape(-1)).reshape(idx.shape)
         return self._pool_log_likelihood(windows)
 
-    def evaluate(self, episodes: int) -> dict:
-        """``episodes`` deterministic episodes, episode k seeded ``eval_seed + k`` (the same for every arm)."""
+    def evaluate(self, episodes: int, final: bool = False) -> dict:
+        """``episodes`` deterministic episodes, episode k seeded ``eval_seed + k`` (the same for every arm).
+
+        The final evaluation of a run with a critic also scores each episode's first step,
+        ``min_k Q_k(s_0, π(s_0))``, beside the episode's discounted return (``critic_q0``,
+        ``discounted_returns``): the critic's on-policy value error, which CODA's argument predicts is
+        smaller when the critic is trained on on-policy data.
+        """
         t0 = time.perf_counter()
         env = make_env(self.cfg, seed=self.cfg.eval_seed)  # the same episodes at every evaluation
         env.append_transform(self.actor.make_tensordict_primer())
-        returns = evaluate_actor(self.actor, env, episodes)
+        gamma = self.loss.config.gamma if self.opt_critic is not None else 0.99
+        played = evaluate_episodes(self.actor, env, episodes, gamma=gamma)
         env.close()
-        seconds = time.perf_counter() - t0
-        self.seconds["eval"] += seconds
-        entry = {"step": self.step, "returns": returns, "mean": sum(returns) / max(len(returns), 1), "seconds": seconds}
+        returns = [e["return"] for e in played]
+        entry = {"step": self.step, "returns": returns, "mean": sum(returns) / max(len(returns), 1)}
+        if final and self.opt_critic is not None and played:
+            with torch.no_grad():
+                state = torch.stack([e["state0"] for e in played])[:, None].to(self.device)  # [E, 1, S]
+                action = torch.stack([e["action0"] for e in played])[:, None].to(self.device)  # [E, 1, N, A]
+                q0 = self.loss._q(self.loss.qvalue_network_params, state, action).amin(0)[:, 0]  # [E]
+            entry["critic_q0"] = q0.cpu().tolist()
+            entry["discounted_returns"] = [e["discounted_return"] for e in played]
+        entry["seconds"] = time.perf_counter() - t0
+        self.seconds["eval"] += entry["seconds"]
         self.evals.append(entry)
         return entry
 
@@ -310,7 +325,8 @@ def train_mamujoco(cfg: MaMuJoCoTrainConfig, progress: bool = True) -> dict:
                 bar.set_postfix(q=f"{row.get('q_data', float('nan')):.1f}", bc=f"{row.get('bc_loss', 0):.3f}")
             last = run.step == cfg.updates  # the final evaluation plays final_eval_episodes, the others eval_episodes
             if cfg.eval_episodes and (last or run.step % cfg.eval_every == 0):
-                entry = run.evaluate((cfg.final_eval_episodes or cfg.eval_episodes) if last else cfg.eval_episodes)
+                entry = run.evaluate((cfg.final_eval_episodes or cfg.eval_episodes) if last else cfg.eval_episodes,
+                                     final=last)
                 logger.log_scalar("eval_return", entry["mean"], step=run.step)
                 bar.write(f"[{cfg.dataset} {cfg.name} seed {cfg.seed}] update {run.step}: "
                           f"eval return {entry['mean']:.1f}")

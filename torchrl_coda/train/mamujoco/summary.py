@@ -235,6 +235,7 @@ def summarise(runs: Sequence[dict], at: int | None = None, q_reference: bool = T
                 "failed_episode_fraction": (sum(x < FAILED_FRACTION * ref for x in episodes) / len(episodes)
                                             if ref and episodes else None),
                 "median_episode_return": sorted(episodes)[len(episodes) // 2] if episodes else None,
+                **_on_policy_value_error(rs),
             }
             last_q = [next((h["q_data"] for h in reversed(r["history"]) if "q_data" in h), None) for r in rs]
             last_q = [q for q in last_q if q is not None]
@@ -295,6 +296,25 @@ def _time_of(rs: Sequence[dict]) -> dict:
     starts = [r["finished_at"] - _run_seconds(r) for r in rs if r.get("finished_at")]
     return {"runs": len(rs), "run_hours": sum(_run_seconds(r) for r in rs) / 3600,
             "wall_hours": (max(ends) - min(starts)) / 3600 if ends else None}
+
+
+def _on_policy_value_error(rs) -> dict:
+    """The critic against the Monte-Carlo return on the final evaluation's own episodes: per run the mean
+    ``min_k Q_k(s_0, π(s_0))`` and the mean discounted return from ``s_0``, then means over runs; the error
+    ``Q − G`` also as a fraction of ``|G|``. ``None`` where the runs recorded neither (BC, older runs)."""
+    pairs = []
+    for r in rs:
+        q, g = r["_final"].get("critic_q0"), r["_final"].get("discounted_returns")
+        if q and g:
+            pairs.append((sum(q) / len(q), sum(g) / len(g)))
+    if not pairs:
+        return {"on_policy_q0": None, "on_policy_mc_return": None, "on_policy_value_error": None,
+                "on_policy_value_error_rel": None}
+    q = sum(p[0] for p in pairs) / len(pairs)
+    g = sum(p[1] for p in pairs) / len(pairs)
+    err = sum(p[0] - p[1] for p in pairs) / len(pairs)
+    return {"on_policy_q0": q, "on_policy_mc_return": g, "on_policy_value_error": err,
+            "on_policy_value_error_rel": err / abs(g) if g else None}
 
 
 def _refresh_values(rs, key):

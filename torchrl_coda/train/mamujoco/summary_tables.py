@@ -13,7 +13,7 @@ from pathlib import Path
 
 from torchrl_coda.train.mamujoco.summary import ARM_ORDER, arm_label, arms_present, datasets_of
 
-__all__ = ["markdown_table", "realism_table", "paired_table", "results_page"]
+__all__ = ["markdown_table", "realism_table", "paired_table", "critic_table", "results_page"]
 
 
 def _fmt(m, se):
@@ -114,6 +114,25 @@ def paired_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def critic_table(summary: dict, order: Sequence[str] = ARM_ORDER) -> str:
+    """One row per (dataset, arm with a critic): the critic's on-policy value at the final evaluation's
+    first states, ``min_k Q_k(s_0, π(s_0))``, against the discounted return of the same episodes, and the
+    error ``Q − G`` (absolute and as a fraction of ``|G|``); means over seeds."""
+    head = ["dataset", "arm", "Q(s₀, π(s₀))", "discounted return from s₀", "Q − G", "(Q − G) / |G|"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for ds in datasets_of(summary):
+        e = summary[ds]
+        for m in arms_present({ds: e}, order):
+            d = e["methods"][m]["diagnostics"]
+            if d.get("on_policy_value_error") is None:
+                continue
+            lines.append("| " + " | ".join([ds, e["methods"][m]["label"], _num(d["on_policy_q0"], "{:.1f}"),
+                                            _num(d["on_policy_mc_return"], "{:.1f}"),
+                                            _num(d["on_policy_value_error"], "{:+.1f}"),
+                                            _pct(d["on_policy_value_error_rel"])]) + " |")
+    return "\n".join(lines)
+
+
 def results_page(summary: dict, command: str, figures: Sequence[str] = (), title: str = "MaMuJoCo comparison") -> str:
     """The whole results page: how it was made, the three tables, the figures, the commits and the time.
 
@@ -143,7 +162,13 @@ def results_page(summary: dict, command: str, figures: Sequence[str] = (), title
              "the pool just made (fresh) and of the previous pool at the same moment (stale), over the refreshes "
              "that have both (the first, at update 0, has no previous pool); stale − fresh is their paired "
              "difference, with the fraction of refreshes where the stale pool scores higher.", "",
-             realism_table(summary), ""]
+             realism_table(summary), "",
+             "## The critic on the policy's own states", "",
+             "At the final evaluation: the critic's value of each episode's first state and action, "
+             "min over the twin critics, against the episode's discounted return (γ of the learner); mean over "
+             "episodes, then seeds. CODA's argument predicts a smaller error when the critic trains on "
+             "on-policy data.", "",
+             critic_table(summary), ""]
     if figures:
         lines += ["## Figures", ""] + [f"![{Path(f).stem}]({f})" for f in figures] + [""]
     lines += ["## Time", "", "| dataset | runs | run time, all runs (h) | wall span (h) |", "|---|---|---|---|"]
