@@ -30,14 +30,13 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from torchrl_coda.train.mamujoco.paired import t_quantile  # noqa: E402
+from torchrl_coda.train.mamujoco.paper import paper_difference  # noqa: E402
 
 #: (a, b) pairs of the issue's targets: the primary one first
 PAIRS = (("maddpg_bc-coda-0.6", "maddpg_bc-diffusion"), ("maddpg_bc-diffusion", "maddpg_bc-none"),
          ("maddpg_bc-coda-auto", "maddpg_bc-coda-0.6"), ("maddpg_bc-coda-auto", "maddpg_bc-none"))
 #: (seeds, episodes) designs of the grid's plan
 DESIGNS = ((5, 10), (5, 100), (10, 100), (16, 100), (16, 10), (32, 100))
-#: the paper's CODA − unconditional gap on 2HalfCheetah Replay, as a fraction of its unconditional mean
-PAPER_GAP = {"Replay": (6925 - 6439) / 6439}
 
 
 def _var(xs):
@@ -95,7 +94,7 @@ def main(argv=None) -> dict:
                          "seed_sd_fraction": math.sqrt(c["seed_var"]) / ref,
                          "episode_sd_fraction": math.sqrt((c["within_var_a"] + c["within_var_b"]) / 2) / ref,
                          "half_width_fraction": designs,
-                         "paper_gap_fraction": PAPER_GAP.get(group.split("/")[-1]) if a == PAIRS[0][0] and b == PAIRS[0][1] else None})
+                         "paper_difference_fraction": paper_difference(group if "/" in group else f"2halfcheetah/{group}", a, b)})
     out = {"summary": args.summary, "designs": [list(d) for d in DESIGNS], "rows": rows,
            "model": "Var(d_s) = seed_var + (within_var_a + within_var_b) / n; half-width t_{0.975,S-1} sqrt(Var/S)"}
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)

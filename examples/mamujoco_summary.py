@@ -8,7 +8,8 @@ datasets) and writes to ``--results``: ``table.md`` (evaluation return at update
 each run's last, mean ± s.e. over seeds, beside each dataset's mean return), ``paired.md`` (paired
 differences over matched seeds with 95 % t intervals), ``realism.md`` (each synthetic arm's pool
 realism, λ and generation cost), ``critic.md`` (the critic's on-policy value error at the final
-evaluation's first states), ``bars.png`` (returns as a fraction of the dataset mean),
+evaluation's first states), ``paper.md`` (the paper's Table 1 beside ours, with the directions),
+``lambda.png`` (return, pool likelihood and realism against a fixed λ, where two or more ran), ``bars.png`` (returns as a fraction of the dataset mean),
 ``curves.png`` (evaluation return against updates), ``critic.png`` (mean Q on dataset and policy
 actions against updates, beside the dataset's Monte-Carlo return-to-go) and ``summary.json`` (all of
 it, per seed and per episode, with the CODA and learner diagnostics). ``--page`` also writes the
@@ -26,8 +27,9 @@ from pathlib import Path
 from torchrl_coda.checkpoint import atomic_write_json
 from torchrl_coda.cli import ArgumentParser, user_errors
 from torchrl_coda.train.mamujoco.summary import arm_of, collect_runs, summarise
-from torchrl_coda.train.mamujoco.summary_plots import plot_bars, plot_critic, plot_curves
-from torchrl_coda.train.mamujoco.summary_tables import critic_table, markdown_table, paired_table, realism_table, results_page
+from torchrl_coda.train.mamujoco.summary_plots import plot_bars, plot_critic, plot_curves, plot_lambda_response
+from torchrl_coda.train.mamujoco.summary_tables import (critic_table, markdown_table, paired_table, paper_table,
+                                                         realism_table, results_page)
 
 FIGURES = ("bars.png", "curves.png", "critic.png")
 
@@ -61,9 +63,11 @@ def main(argv=None) -> dict:
     (out / "paired.md").write_text(paired_table(summary) + "\n")
     (out / "realism.md").write_text(realism_table(summary) + "\n")
     (out / "critic.md").write_text(critic_table(summary) + "\n")
+    (out / "paper.md").write_text(paper_table(summary) + "\n")
     plot_bars(summary, out / "bars.png")
     plot_curves(summary, out / "curves.png")
     plot_critic(summary, out / "critic.png")
+    figures = list(FIGURES) + (["lambda.png"] if plot_lambda_response(summary, out / "lambda.png") else [])
     keys = ("dataset", "arm", "learner", "method", "seed", "final_return", "final_returns", "path", "code")
     runs_brief = [{**{k: r.get(k) for k in keys}, "arm": arm_of(r)} for r in runs]
     atomic_write_json(out / "summary.json", {"groups": summary, "runs": runs_brief})
@@ -71,7 +75,7 @@ def main(argv=None) -> dict:
         page = Path(args.page)
         page.parent.mkdir(parents=True, exist_ok=True)
         command = "python examples/mamujoco_summary.py " + shlex.join(argv if argv is not None else sys.argv[1:])
-        figures = [os.path.relpath(out / f, page.parent) for f in FIGURES]
+        figures = [os.path.relpath(out / f, page.parent) for f in figures]
         page.write_text(results_page(summary, command.strip(), figures))
     print(table)
     if "_left_out" in summary:

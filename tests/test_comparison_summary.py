@@ -78,7 +78,7 @@ def test_lambda_arms_are_summarised_apart_with_paired_differences(runs):
     paired = {(p["a"], p["b"]): p for p in summary["2halfcheetah/Replay"]["paired"]}
     assert set(paired) == {("maddpg_bc-coda-auto", "maddpg_bc-none"), ("maddpg_bc-coda-auto", "maddpg_bc-coda-0.6"),
                            ("maddpg_bc-diffusion", "maddpg_bc-none"), ("maddpg_bc-coda-auto", "maddpg_bc-diffusion"),
-                           ("maddpg_bc-coda-0.6", "maddpg_bc-none")}
+                           ("maddpg_bc-coda-0.6", "maddpg_bc-none"), ("maddpg_bc-coda-0.6", "maddpg_bc-diffusion")}
     assert paired[("maddpg_bc-coda-0.6", "maddpg_bc-none")]["differences"] == [-10.0, -11.0, -12.0]
     auto_none = paired[("maddpg_bc-coda-auto", "maddpg_bc-none")]
     assert auto_none["differences"] == [10.0, 11.0, 12.0] and auto_none["n"] == 3
@@ -94,6 +94,28 @@ def test_lambda_arms_are_summarised_apart_with_paired_differences(runs):
     assert ("| 2halfcheetah/Replay | + CODA (λ = 0.6) | 90.0 ± 0.0 | 0.6 | 0.200 | 0.100 | 0.000 | -2.000 / -3.000 | "
             "-1.0000 (0%) | 25% |") in table
     assert "1–3 (median 3)" in table  # the adaptive arm's λ over its refreshes
+
+
+def test_paper_table_directions_and_lambda_response(runs, tmp_path):
+    from torchrl_coda.train.mamujoco.paper import direction
+    from torchrl_coda.train.mamujoco.summary_plots import lambda_response, plot_lambda_response
+    from torchrl_coda.train.mamujoco.summary_tables import paper_table
+
+    (runs / "no.vlt").mkdir()
+    (runs / "no.vlt" / "Replay.json").write_text(json.dumps({"return_mean": 100.0}))
+    summary = summarise(collect_runs(runs), q_reference=False)
+    table = paper_table(summary)
+    row = next(line for line in table.splitlines() if line.startswith("| 2halfcheetah | Replay |"))
+    assert "6855.0 ± 79.7" in row and "6438.9 ± 135.3" in row and "6925.0 ± 72.9" in row  # the paper's Table 1
+    # CODA λ 0.6 − unconditional: -5 on every seed, the paper's +7.6 %: opposite
+    assert "-5.0 % (-5.0 % … -5.0 %, n=3) / +7.6 % → opposite" in row
+    # + unconditional − MADDPG+BC: -5, -6, -7 (t interval -8.5 … -3.5), the paper's -6.1 %: its direction
+    assert "-6.0 % (-8.5 % … -3.5 %, n=3) / -6.1 % → the paper's" in row
+    assert direction(-1.0, 2.0, 0.05) == "within noise (the paper's side)" and direction(float("nan"), 1.0, 0.1) == "–"
+    pts = lambda_response(summary["2halfcheetah/Replay"])
+    assert [(p["lambda"], p["mean"], p["pool_logp"]) for p in pts] == [(0.0, 95.0, -3.0), (0.6, 90.0, -2.0)]
+    assert plot_lambda_response(summary, tmp_path / "lambda.png") == ["2halfcheetah/Replay"]
+    assert (tmp_path / "lambda.png").stat().st_size > 10_000
 
 
 def test_summary_command_writes_the_page(runs, tmp_path):

@@ -41,8 +41,9 @@ METHOD_LABELS = {
     ("maddpg_bc", "coda"): "+ CODA",
     ("bc", "none"): "BC only",
 }
-# the comparisons the table reports as paired differences (a − b over matched seeds)
-PAIRS = (("maddpg_bc-coda-auto", "maddpg_bc-none"), ("maddpg_bc-coda-0.6", "maddpg_bc-none"),
+# the comparisons the table reports as paired differences (a − b over matched seeds); the first is the
+# comparison's primary one, named in advance: CODA at the paper's λ against unconditional diffusion
+PAIRS = (("maddpg_bc-coda-0.6", "maddpg_bc-diffusion"), ("maddpg_bc-coda-auto", "maddpg_bc-none"), ("maddpg_bc-coda-0.6", "maddpg_bc-none"),
          ("maddpg_bc-diffusion", "maddpg_bc-none"), ("maddpg_bc-coda-auto", "maddpg_bc-coda-0.6"),
          ("maddpg_bc-coda-auto", "maddpg_bc-diffusion"))
 POOL_REALISM_KEYS = ("state_error", "reward_error_rel", "observation_mismatch")

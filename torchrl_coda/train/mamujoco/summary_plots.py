@@ -1,6 +1,7 @@
 """Figures of the MaMuJoCo comparison from a :func:`~torchrl_coda.train.mamujoco.summary.summarise` result:
 final returns as a fraction of the dataset mean (:func:`plot_bars`), evaluation curves
-(:func:`plot_curves`) and the critic's values against the Monte-Carlo reference (:func:`plot_critic`)."""
+(:func:`plot_curves`), the critic's values against the Monte-Carlo reference (:func:`plot_critic`) and
+the response to the guidance scale λ (:func:`plot_lambda_response`)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from pathlib import Path
 
 from torchrl_coda.train.mamujoco.summary import COLOURS, arm_label, arms_present, datasets_of
 
-__all__ = ["plot_bars", "plot_curves", "plot_critic"]
+__all__ = ["plot_bars", "plot_curves", "plot_critic", "lambda_response", "plot_lambda_response"]
 
 
 def _plt():
@@ -92,3 +93,63 @@ def plot_critic(summary: dict, path: str | Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
+
+
+def lambda_response(entry: dict) -> list[dict]:
+    """The fixed-λ arms of one summary group, unconditional diffusion as λ = 0, sorted by λ: each with its
+    mean return ± s.e., the fresh pools' on-policy log-likelihood and the pools' state error."""
+    pts = []
+    for m, g in entry["methods"].items():
+        learner, method, *scale = m.split("-", 2)
+        if method == "diffusion":
+            lam = 0.0
+        elif method == "coda" and scale and scale[0] != "auto":
+            lam = float(scale[0])
+        else:
+            continue
+        d = g["diagnostics"]
+        pts.append({"arm": m, "lambda": lam, "mean": g["mean"], "se": g["se"], "n": len(g["final_returns"]),
+                    "pool_logp": d.get("fresh_pool_logp") if d.get("fresh_pool_logp") is not None else d.get("pool_logp"),
+                    "pool_state_error": (d.get("pool_realism") or {}).get("state_error")})
+    return sorted(pts, key=lambda p: p["lambda"])
+
+
+def plot_lambda_response(summary: dict, path: str | Path, groups=None) -> list[str]:
+    """Per group with two or more λ (unconditional = 0): final return against λ (left), and the pools'
+    on-policy log-likelihood with their one-step state error on a second axis (right); the adaptive arm's
+    mean as a band. Returns the groups drawn (nothing is written when there are none)."""
+    plt = _plt()
+    groups = [g for g in (groups or datasets_of(summary)) if len(lambda_response(summary[g])) >= 2]
+    if not groups:
+        return []
+    fig, axes = plt.subplots(len(groups), 2, figsize=(9.5, 3.4 * len(groups)), squeeze=False)
+    for (ax, ax2), group in zip(axes, groups):
+        e = summary[group]
+        pts = lambda_response(e)
+        xs = [p["lambda"] for p in pts]
+        ax.errorbar(xs, [p["mean"] for p in pts], yerr=[0.0 if math.isnan(p["se"]) else p["se"] for p in pts],
+                    marker="o", capsize=3, color="tab:purple", label="fixed λ (0: unconditional)")
+        auto = e["methods"].get("maddpg_bc-coda-auto")
+        if auto is not None:
+            se = 0.0 if math.isnan(auto["se"]) else auto["se"]
+            ax.axhspan(auto["mean"] - se, auto["mean"] + se, color="tab:blue", alpha=0.2, label="adaptive λ (± s.e.)")
+        if e.get("dataset_mean_return"):
+            ax.axhline(e["dataset_mean_return"], color="k", lw=0.8, ls="--", label="dataset mean")
+        ax.set(xscale="symlog", xlabel="guidance scale λ", ylabel="final return", title=group)
+        ax.legend(fontsize=7)
+        lp = [(p["lambda"], p["pool_logp"]) for p in pts if p["pool_logp"] is not None]
+        se_ = [(p["lambda"], p["pool_state_error"]) for p in pts if p["pool_state_error"] is not None]
+        if lp:
+            ax2.plot(*zip(*lp), marker="o", color="tab:green", label="pool log-likelihood (fresh)")
+        ax2.set(xscale="symlog", xlabel="guidance scale λ", ylabel="nats per action entry", title=f"{group}: pools")
+        twin = ax2.twinx()
+        if se_:
+            twin.plot(*zip(*se_), marker="s", color="tab:red", label="pool state error (std)")
+        twin.set_ylabel("one-step state error (data std)")
+        handles = ax2.get_legend_handles_labels()[0] + twin.get_legend_handles_labels()[0]
+        if handles:
+            ax2.legend(handles, [h.get_label() for h in handles], fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return groups

@@ -11,9 +11,10 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
-from torchrl_coda.train.mamujoco.summary import ARM_ORDER, arm_label, arms_present, datasets_of
+from torchrl_coda.train.mamujoco.paper import PAPER_ARMS, PAPER_TABLE, direction, paper_difference
+from torchrl_coda.train.mamujoco.summary import ARM_ORDER, PAIRS, arm_label, arms_present, datasets_of
 
-__all__ = ["markdown_table", "realism_table", "paired_table", "critic_table", "results_page"]
+__all__ = ["markdown_table", "realism_table", "paired_table", "critic_table", "paper_table", "results_page"]
 
 
 def _fmt(m, se):
@@ -133,6 +134,44 @@ def critic_table(summary: dict, order: Sequence[str] = ARM_ORDER) -> str:
     return "\n".join(lines)
 
 
+def _pair(entry: dict, a: str, b: str) -> dict | None:
+    return next((p for p in entry.get("paired", []) if p["a"] == a and p["b"] == b), None)
+
+
+def paper_table(summary: dict) -> str:
+    """The paper's Table 1 in its shape (task × dataset × MADDPG+BC, + diffusion, CODA), ours beside it (the
+    arms present) with our adaptive-λ column, then the primary difference (CODA λ 0.6 − unconditional) and + unconditional −
+    MADDPG+BC: our paired 95 % interval as a % of the dataset mean, the paper's difference as a % of its
+    baseline arm, and the direction (:func:`~torchrl_coda.train.mamujoco.paper.direction`)."""
+    present = set(arms_present(summary))
+    ours = [m for m in list(PAPER_ARMS) + ["maddpg_bc-coda-auto"] if m in present]
+    pairs = [(a, b) for a, b in (PAIRS[0], ("maddpg_bc-diffusion", "maddpg_bc-none")) if {a, b} <= present]
+    head = (["task", "dataset"] + [f"ours: {arm_label(m)}" for m in ours] + [f"paper: {v}" for v in PAPER_ARMS.values()]
+            + [f"{arm_label(a)} − {arm_label(b)}: ours (95 % CI) / paper → direction" for a, b in pairs])
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for group in datasets_of(summary):
+        e = summary[group]
+        task, ds = group.split("/", 1) if "/" in group else ("2halfcheetah", group)
+        cells = [task, ds]
+        for m in ours:
+            g = e["methods"].get(m)
+            cells.append("–" if g is None else f"{_fmt(g['mean'], g['se'])} (n={len(g['final_returns'])})")
+        paper = PAPER_TABLE.get(f"{task}/{ds}", {})
+        cells += [("–" if m not in paper else f"{paper[m][0]:.1f} ± {paper[m][1]:.1f}") for m in PAPER_ARMS]
+        for a, b in pairs:
+            p, theirs = _pair(e, a, b), paper_difference(f"{task}/{ds}", a, b)
+            if p is None:
+                cells.append("–")
+                continue
+            f = p["fraction_of_dataset_mean"]
+            ci = ("–" if f["ci_low"] is None or math.isnan(f["ci_low"])
+                  else f"{_pct(f['mean'])} ({_pct(f['ci_low'])} … {_pct(f['ci_high'])}, n={p['n']})")
+            verdict = direction(f["ci_low"], f["ci_high"], theirs) if f["ci_low"] is not None else "–"
+            cells.append(f"{ci} / {_pct(theirs)} → {verdict}")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def results_page(summary: dict, command: str, figures: Sequence[str] = (), title: str = "MaMuJoCo comparison") -> str:
     """The whole results page: how it was made, the three tables, the figures, the commits and the time.
 
@@ -150,7 +189,12 @@ def results_page(summary: dict, command: str, figures: Sequence[str] = (), title
              + ("its last evaluation" if at == {None} else f"update {', '.join(str(a) for a in sorted(at, key=str))}")
              + "; mean ± standard error over seeds, n seeds, the percentage of the dataset's mean episode return, "
              "and the share of all those episodes that failed (return below 10 % of the dataset mean).",
-             "", "## Returns", "", markdown_table(summary, fractions=True), "",
+             "", "## The paper's table", "",
+             "The paper's Table 1 (16 seeds × 10 episodes on OG-MARL's datasets) beside ours (other datasets of "
+             "the same tasks: compare directions, not levels). The last two columns are the primary comparison, "
+             "named in advance, and synthetic data's non-inferiority.", "",
+             paper_table(summary), "",
+             "## Returns", "", markdown_table(summary, fractions=True), "",
              "## Paired differences over matched seeds", "",
              "Each seed's difference of final returns between two arms (same seed: same initialisation and "
              "real batches); 95 % interval of Student's t with n − 1 degrees of freedom.", "",
