@@ -61,9 +61,17 @@ VARIANTS: dict[str, dict] = {
     "std_w64_pmean_smax5": {"reuse": "std_w64_pmean", "sampler": {"S_max": 5.0}},
     "std_w64_8k_cosine": {**_STD, "fit_steps": 8000, "lr_schedule": "cosine"},
     "std_w64_8k_cosine_smax5": {"reuse": "std_w64_8k_cosine", "sampler": {"S_max": 5.0}},
-    # the shipped default: the model mamujoco_fit_diffusion.py fits with no flags (read from its path)
-    "default": {**_STD, "model": "runs/mamujoco/2halfcheetah/diffusion/{dataset}.pt", "fit_steps": 8000, "lr_schedule": "cosine",
-                "loss": {"P_mean": -0.5}, "sampler": {"S_max": 5.0}},
+    # the default until width 96: the model mamujoco_fit_diffusion.py fitted with no flags (read from its path, in
+    # the run layout before scenario keys)
+    "default_w64": {**_STD, "model": "runs/mamujoco/diffusion/{dataset}.pt", "fit_steps": 8000, "lr_schedule": "cosine",
+                    "loss": {"P_mean": -0.5}, "sampler": {"S_max": 5.0}},
+    # the same settings at width 96 (python examples/mamujoco_fit_diffusion.py --dataset <vault> --diffusion-width 96
+    # --out-dir runs/w96); "report" takes the seeds' headlines from mamujoco_realism.py's report of the same model
+    # and sampler instead of sampling them again
+    "default_w96": {**_STD, "unet": {"dim": 96}, "model": "runs/w96/diffusion/{dataset}.pt", "fit_steps": 8000,
+                    "lr_schedule": "cosine", "loss": {"P_mean": -0.5}, "sampler": {"S_max": 5.0},
+                    "report": "results/realism/{dataset}/realism.json"},
+    "default_w96_steps80": {"reuse": "default_w96", "sampler": {"num_steps": 80}, "report": None},
 }
 
 
@@ -92,7 +100,9 @@ CHANGES = {
     "std_w64_pmean_smax5": "std_w64_pmean, churn below sigma 5",
     "std_w64_8k_cosine": "std_w64_8k + cosine lr decay",
     "std_w64_8k_cosine_smax5": "std_w64_8k_cosine, churn below sigma 5",
-    "default": "std_w64_8k_cosine_smax5 + P_mean -0.5 (the shipped default, fitted by mamujoco_fit_diffusion.py)",
+    "default_w64": "std_w64_8k_cosine_smax5 + P_mean -0.5 (the default until width 96, fitted by mamujoco_fit_diffusion.py)",
+    "default_w96": "default_w64 at width 96 (fitted by mamujoco_fit_diffusion.py --diffusion-width 96; two fits side by side)",
+    "default_w96_steps80": "default_w96 sampled with 80 Heun steps",
 }
 
 SEEDS = (0, 1, 2)  # each variant's report: 1000 windows from each seed; the table shows the mean
@@ -114,6 +124,7 @@ def variant_config(name: str) -> tuple[DiffusionConfig, dict]:
     fit = {k: merged.pop(k) for k in ("fit_steps", "observations")}
     fit["reuse"], fit["model"] = reuse, merged.pop("model", None)
     fit["use_ema"] = merged.pop("use_ema", True)
+    fit["report"] = merged.pop("report", None)
     # every variant is an override of the paper's settings (the base row), not of today's defaults
     return DiffusionConfig.paper(**merged), fit
 
@@ -182,17 +193,20 @@ def main(argv=None) -> None:
         model = TrajectoryDiffusion.load(path)
         model.config = dataclasses.replace(model.config, sampler=config.sampler)  # a variant may sample differently
         fit_seconds = json.loads(timing.read_text())["fit_seconds"]
-        reports = [realism_report(model.sample(args.windows, generator=torch.Generator().manual_seed(seed),
-                                               use_ema=fit["use_ema"]),
-                                  reference, simulator=simulator) for seed in SEEDS]
-        headlines = [r.headline() for r in reports]
+        given = _given_report(fit["report"], args, path, model)
+        if given is not None:  # the same windows as mamujoco_realism.py's report: taken from it, not sampled again
+            headlines, summary = given["synthetic_headlines"], given["synthetic"]
+        else:
+            reports = [realism_report(model.sample(args.windows, generator=torch.Generator().manual_seed(seed),
+                                                   use_ema=fit["use_ema"]),
+                                      reference, simulator=simulator) for seed in SEEDS]
+            headlines, summary = [r.headline() for r in reports], reports[0].summary()
         mean = {k: sum(h[k] for h in headlines) / len(headlines) for k in headlines[0] if headlines[0][k] is not None}
-        report = reports[0]
         results["variants"][name] = {"overrides": VARIANTS[name], "config": model.config.to_dict(),
                                      "observations": fit["observations"], "fit_steps": fit["fit_steps"],
                                      "fit_seconds": fit_seconds, "seeds": list(SEEDS), "headlines": headlines,
                                      "headline_mean": mean, "failures": _failures(mean),
-                                     "report": report.summary()}
+                                     "report": summary, "from_report": None if given is None else given["_path"]}
         results["machine"] = {"cpu": _cpu_name(), "threads": 1, "matmul_gflops": _matmul_rate()}
         results["variants"][name]["machine"] = results["machine"]  # rows may come from different machines
         out.parent.mkdir(parents=True, exist_ok=True)
@@ -207,6 +221,24 @@ def main(argv=None) -> None:
 
 #: one recipe (obs_derived_w64_standard: 4000 x 256, constant lr) at increasing widths: the compute curve
 WIDTH_LINEAGE = ("obs_derived_w64_standard", "std_w96", "std_w128")
+
+
+def _given_report(template: str | None, args, model_path: Path, model) -> dict | None:
+    """``mamujoco_realism.py``'s report of this very model, sampler and windows, or ``None`` (then sample)."""
+    if not template:
+        return None
+    path = Path(template.format(dataset=args.dataset))
+    if not path.exists():
+        raise SystemExit(f"{path} absent: python examples/mamujoco_realism.py --model {model_path} "
+                         f"--dataset {args.dataset} --out {path.parent} --check")
+    rep = json.loads(path.read_text())
+    same = (Path(rep["config"]["model"]).resolve() == model_path.resolve()
+            and rep["model_config"]["sampler"] == model.config.to_dict()["sampler"]
+            and rep["config"]["windows"] == args.windows and list(rep["config"]["seeds"]) == list(SEEDS)
+            and rep["config"]["held_out_episodes"] == 5)
+    if not same:
+        raise SystemExit(f"{path} is a report of another model, sampler, window count or seeds than this variant")
+    return {**rep, "_path": str(path)}
 
 
 def fit_flops(config: DiffusionConfig, channels: int, steps: int) -> float:
