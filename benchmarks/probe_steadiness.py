@@ -41,7 +41,9 @@ def spread(values: list[float]) -> dict:
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--dataset", default="Replay", help="vault uid of the model (default: %(default)s)")
-    p.add_argument("--out-dir", default="runs/mamujoco", help="run root holding diffusion/ (default: %(default)s)")
+    p.add_argument("--out-dir", default="runs/mamujoco", help="run root holding <scenario>/diffusion/ (default: %(default)s)")
+    p.add_argument("--model", default="", help="the fitted model (default: the run root's, <out-dir>/2halfcheetah/diffusion/<dataset>.pt)")
+    p.add_argument("--width", type=int, default=None, help="its U-Net width, when not the default's")
     p.add_argument("--policy", default="Good", help="behaviour actors that guide (default: %(default)s)")
     p.add_argument("--scale", type=float, default=1.0, help="guidance scale λ (default: %(default)s)")
     p.add_argument("--probes", type=int, default=16, help="probes (default: %(default)s)")
@@ -50,7 +52,8 @@ def main(argv=None) -> dict:
     p.add_argument("--out", default=str(REPO / "benchmarks" / "results" / "probe_steadiness.json"))
     a = p.parse_args(argv)
     torch.set_num_threads(1)
-    cfg = MaMuJoCoTrainConfig(dataset=a.dataset, method="coda", out_dir=a.out_dir)
+    extra = {} if a.width is None else {"diffusion_width": a.width}
+    cfg = MaMuJoCoTrainConfig(dataset=a.dataset, method="coda", out_dir=a.out_dir, diffusion_path=a.model, **extra)
     model, info = fit_or_load_diffusion(cfg, progress=True)
     reference, simulator = realism_judge(cfg)
     realism = PhysicsRealism(simulator, model.layout, reference.state_std, reference.state_constant)
