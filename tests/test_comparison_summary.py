@@ -118,6 +118,25 @@ def test_paper_table_directions_and_lambda_response(runs, tmp_path):
     assert (tmp_path / "lambda.png").stat().st_size > 10_000
 
 
+def test_why_the_adaptive_lambda_chose_what_it_chose():
+    from torchrl_coda.train.mamujoco.summary import binding_reason, lambda_binding
+
+    grid, ll = [0.0, 0.3, 1.0, 3.0], [-3.0, -2.0, -1.0, -1.5]
+    # the likelihood peaks at 1, which the realism rule refused: it bound, and 0.3 was chosen
+    assert binding_reason({"guidance_scale": 0.3, "grid": grid, "log_likelihood": ll,
+                           "admissible": [True, True, False, False]}) == "realism"
+    assert binding_reason({"guidance_scale": 1.0, "grid": grid, "log_likelihood": ll,
+                           "admissible": [True] * 4, "stopped_at_collapse": True}) == "likelihood"
+    rising = [-3.0, -2.0, -1.0, -0.5]
+    assert binding_reason({"guidance_scale": 3.0, "grid": grid, "log_likelihood": rising,
+                           "admissible": [True] * 4}) == "grid_edge"
+    assert binding_reason({"guidance_scale": None, "grid": grid, "log_likelihood": ll}) is None  # unguided
+    shares = lambda_binding([{"guidance_scale": 0.3, "grid": grid, "log_likelihood": ll,
+                              "admissible": [True, True, False, False]},
+                             {"guidance_scale": 3.0, "grid": grid, "log_likelihood": rising, "admissible": [True] * 4}])
+    assert shares == {"realism": 0.5, "grid_edge": 0.5, "likelihood": 0.0, "rounds": 2}
+
+
 def test_summary_command_writes_the_page(runs, tmp_path):
     import importlib.util
     from pathlib import Path

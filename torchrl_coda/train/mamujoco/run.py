@@ -213,7 +213,8 @@ class _Run:
     def _log_refresh(self, old_pool, seconds: float) -> None:
         entry = {"step": self.step, "seconds": seconds, "pool_logp": self._pool_log_likelihood(self.transform._windows)}
         last = getattr(self.transform.source, "last_round", None) or {}
-        for key in ("guidance_scale", "probe_seconds", "grid", "log_likelihood", "realism"):
+        for key in ("guidance_scale", "probe_seconds", "grid", "log_likelihood", "realism", "realism_probe", "admissible",
+                    "stopped_at_collapse"):
             if key in last:
                 entry[key] = last[key]
         if old_pool is not None:

@@ -27,7 +27,8 @@ from torchrl_coda.train.mamujoco.config import arm_name
 from torchrl_coda.train.mamujoco.paired import paired_difference, seeds_to_finals
 
 __all__ = ["collect_runs", "mean_se", "dataset_mean_return", "discounted_return_to_go", "dataset_q_reference", "summarise",
-           "paired_differences", "arm_of", "arm_label", "arms_present", "datasets_of", "group_of", "scenario_of"]
+           "paired_differences", "arm_of", "arm_label", "arms_present", "datasets_of", "group_of", "scenario_of",
+           "binding_reason", "lambda_binding"]
 
 GAMMA = 0.99  # MADDPGBCConfig.gamma: the discount of the critic the Monte-Carlo reference is compared with
 FAILED_FRACTION = 0.1  # an evaluation episode "fails" below this fraction of the dataset mean return (a stall)
@@ -232,6 +233,7 @@ def summarise(runs: Sequence[dict], at: int | None = None, q_reference: bool = T
                 "real_logp": _refresh_mean(rs, "real_logp"),
                 "guidance_scales": sorted({str(r["config"]["guidance_scale"]) for r in rs}),
                 "chosen_guidance_scales": _refresh_values(rs, "guidance_scale"),
+                "lambda_binding": lambda_binding([e for r in rs for e in r.get("refreshes", [])]),
                 "pool_realism": {k: _pool_realism_mean(rs, k) for k in POOL_REALISM_KEYS},
                 "failed_episode_fraction": (sum(x < FAILED_FRACTION * ref for x in episodes) / len(episodes)
                                             if ref and episodes else None),
@@ -297,6 +299,36 @@ def _time_of(rs: Sequence[dict]) -> dict:
     starts = [r["finished_at"] - _run_seconds(r) for r in rs if r.get("finished_at")]
     return {"runs": len(rs), "run_hours": sum(_run_seconds(r) for r in rs) / 3600,
             "wall_hours": (max(ends) - min(starts)) / 3600 if ends else None}
+
+
+def binding_reason(refresh: dict) -> str | None:
+    """Why an adaptive round chose its λ, from its probe (``None`` for a round without one):
+
+    - ``"realism"``: the λ of highest probe likelihood was not admissible (the realism rule bound);
+    - ``"grid_edge"``: the choice is the largest λ probed and probing did not stop at a collapse
+      (a larger λ was never tried);
+    - ``"likelihood"``: the choice is the likelihood's own maximum over the probed grid.
+    """
+    grid, ll = refresh.get("grid"), refresh.get("log_likelihood")
+    if not grid or not ll or refresh.get("guidance_scale") is None:
+        return None
+    finite = [v if math.isfinite(v) else -math.inf for v in ll]
+    top = max(range(len(finite)), key=lambda i: (finite[i], -i))
+    chosen = grid.index(refresh["guidance_scale"]) if refresh["guidance_scale"] in grid else None
+    admissible = refresh.get("admissible")
+    if admissible is not None and not admissible[top]:
+        return "realism"
+    if chosen == len(grid) - 1 and not refresh.get("stopped_at_collapse"):
+        return "grid_edge"
+    return "likelihood"
+
+
+def lambda_binding(refreshes: Sequence[dict]) -> dict | None:
+    """The share of adaptive rounds per :func:`binding_reason` (``None`` without adaptive rounds)."""
+    reasons = [r for r in (binding_reason(e) for e in refreshes) if r is not None]
+    if not reasons:
+        return None
+    return {k: reasons.count(k) / len(reasons) for k in ("realism", "grid_edge", "likelihood")} | {"rounds": len(reasons)}
 
 
 def _on_policy_value_error(rs) -> dict:

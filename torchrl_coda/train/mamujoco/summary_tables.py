@@ -63,7 +63,11 @@ def _scales(g: dict) -> str:
     values = sorted(float(v) for v in chosen)
     if asked != ["auto"] and len(set(values)) == 1:
         return f"{values[0]:g}"
-    return f"{values[0]:g}–{values[-1]:g} (median {values[len(values) // 2]:g})"
+    text = f"{values[0]:g}–{values[-1]:g} (median {values[len(values) // 2]:g})"
+    binding = g["diagnostics"].get("lambda_binding")
+    if binding:  # why the adaptive rounds chose so (summary.binding_reason)
+        text += f"; bound by realism {binding['realism']:.0%}, at the grid's edge {binding['grid_edge']:.0%}"
+    return text
 
 
 def realism_table(summary: dict, order: Sequence[str] = ARM_ORDER) -> str:
