@@ -289,7 +289,8 @@ def naive_predictors(reference) -> dict:
 
 COLUMNS = [("state_error", "state error (std)", "{:.3f}"), ("reward_error_rel", "reward error / reward std", "{:.3f}"),
            ("observation_mismatch", "obs mismatch (std)", "{:.3f}"), ("lag1_max_diff", "max lag-1 diff", "{:.3f}"),
-           ("novelty_ratio", "novelty ratio", "{:.2f}"), ("w1_mean", "mean W1 (std)", "{:.3f}")]
+           ("novelty_ratio", "novelty ratio", "{:.2f}"), ("w1_mean", "mean W1 (std)", "{:.3f}"),
+           ("window_return_w1", "window-return W1 (std)", "{:.3f}")]
 TABLE_START, TABLE_END = "<!-- realism ablation table: written by benchmarks/realism_ablation.py -->", "<!-- end of table -->"
 
 

@@ -200,7 +200,7 @@ def check_model_matches(cfg: RealismConfig, model: TrajectoryDiffusion) -> None:
 HEADLINE = [("state_error", "state error (std)"), ("state_error_max_dim", "worst state dim (std)"),
             ("reward_error_rel", "reward error / reward std"), ("reward_bias_rel", "reward bias / reward std"),
             ("contact_error_rel", "contact error / state stays"), ("observation_mismatch", "obs mismatch (std)"), ("lag1_max_diff", "max lag-1 diff"),
-            ("novelty_ratio", "novelty ratio"), ("w1_mean", "mean W1 (std)")]
+            ("novelty_ratio", "novelty ratio"), ("w1_mean", "mean W1 (std)"), ("window_return_w1", "window-return W1 (std)")]
 
 
 def markdown_tables(result: dict) -> str:

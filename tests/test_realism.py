@@ -112,6 +112,12 @@ def test_copies_of_the_training_data_score_zero_novelty(rollouts, reference, sim
     copies = cut_windows(fit, H, 50)
     rep = realism_report(copies, reference, simulator=simulator)
     assert rep.novelty["ratio"] < 0.05 and rep.failures() == ["novelty_ratio = %.4g, needs >= 0.9" % rep.novelty["ratio"]]
+    # the training windows' returns are the data's own; shifted rewards move the whole distribution
+    assert rep.marginal["window_return_w1"] < 0.25 and rep.headline()["window_return_w1"] == rep.marginal["window_return_w1"]
+    reward = ("next", "agent", "reward")
+    copies.set(reward, copies.get(reward) + 3 * copies.get(reward).std())
+    far = realism_report(copies, reference, simulator=simulator).marginal
+    assert far["window_return_w1"] > 1.0 and far["window_return_mean"] > rep.marginal["window_return_mean"]
 
 
 def test_physics_realism_scores_each_trajectory(reference, simulator):

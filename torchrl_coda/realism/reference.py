@@ -100,6 +100,7 @@ class RealismReference:
     observation_index: list | None = None
     state_constant: torch.Tensor | None = None
     naive_sq_error: dict | None = None
+    data_window_returns: torch.Tensor | None = None
 
     def __post_init__(self):
         if self.state_constant is None:
@@ -161,6 +162,7 @@ class RealismReference:
             held_out_nn=nearest_neighbour_distance(held_feats.flatten(1), bank.flatten(1)),
             held_out_windows=held, observation_index=observation_index, state_constant=constant,
             naive_sq_error=naive_squared_errors(held, keys, state_std),
+            data_window_returns=(stats[..., -1] * std[-1] + mean[-1]).sum(1),  # Σ_t team reward of each window
         )
 
     def naive_errors(self, dims: torch.Tensor) -> dict:

@@ -10,7 +10,7 @@ Sections (each a dict in :meth:`RealismReport.summary`):
 * ``consistency`` (with an observation map): each agent's observation against its state entries;
 * ``temporal``: lag-1 autocorrelation per state channel against the data's (pooled over windows,
   the thresholded one; and within windows, each window's mean removed), step-size ratios;
-* ``marginal``: 1-D Wasserstein distance per channel (state, actions, reward), std units;
+* ``marginal``: 1-D Wasserstein distance per channel (state, actions, reward), std units, and of the windows' returns Σ_t r_t (``window_return_w1``, in units of the data's window-return std);
 * ``novelty``: median nearest-neighbour distance to the training windows, against the held-out
   real windows' (``ratio`` ~1 for new real-looking windows, ~0 for copies of the data);
 * ``on_policy`` (with a policy): the Gaussian-surrogate log-likelihood per action entry
@@ -108,6 +108,7 @@ class RealismReport:
             out["observation_mismatch"] = self.consistency["rms"]
         out["lag1_max_diff"] = self.temporal.get("lag1_max_abs_diff")
         out["w1_mean"] = self.marginal.get("w1_mean")
+        out["window_return_w1"] = self.marginal.get("window_return_w1")
         out["novelty_ratio"] = self.novelty.get("ratio")
         if self.on_policy:
             out["log_likelihood"] = self.on_policy["log_likelihood_per_entry"]
@@ -195,6 +196,13 @@ def realism_report(windows: TensorDictBase, reference: RealismReference, *, simu
     w1 = wasserstein_1d(feats.reshape(-1, feats.shape[-1]), reference.data_marginals)
     report.marginal = {"w1": w1.tolist(), "w1_mean": float(w1.mean()), "w1_max": float(w1.max()),
                        "channels": reference.feature_names}
+    if reference.data_window_returns is not None:  # the distribution of window returns Σ_t r_t, in its data std
+        returns = (feats[..., -1] * reference.feature_std[-1] + reference.feature_mean[-1]).sum(1)
+        data = reference.data_window_returns
+        report.marginal["window_return_w1"] = float(wasserstein_1d(returns[:, None], data[:, None])[0]
+                                                    / data.std().clamp_min(1e-9))
+        report.marginal["window_return_mean"] = float(returns.mean())
+        report.marginal["data_window_return_mean"] = float(data.mean())
     nn = nearest_neighbour_distance(feats.flatten(1), reference.bank)
     floor = float(reference.held_out_nn.median())
     report.novelty = {"nn_median": float(nn.median()), "held_out_nn_median": floor,
