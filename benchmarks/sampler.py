@@ -227,7 +227,8 @@ def benchmark_model(n: int, horizon: int, device: torch.device, network: str = "
     ``network="paper"``: the paper's settings (``DiffusionConfig.paper``: width 16, 2 levels, N = 40,
     all 49 channels);
     ``"mamujoco"``: the MaMuJoCo generator's defaults (``MaMuJoCoTrainConfig``'s ``diffusion_*``:
-    width 64, z-score normaliser, observations derived from the state, 25 channels).
+    its width (96; 64 in the committed sampler_mamujoco.json), z-score normaliser, observations derived from
+    the state, 25 channels).
     ``sample_batch_size = n``. Untrained, but its weights are perturbed (seeded) so that the
     zero-initialised output layer is not zero, and its normaliser is fitted on stand-in data
     (actions in bounds).
@@ -268,7 +269,7 @@ def main() -> dict:
                    help="also time unguided/guided sampling with DiffusionConfig(autocast=...) (rows *_bf16)")
     p.add_argument("--network", default="paper", choices=["paper", "mamujoco"],
                    help="paper: DiffusionConfig.paper() (width 16, 49 channels); mamujoco: the MaMuJoCo generator, "
-                        "DiffusionConfig's defaults with observations derived (width 64, 25 channels)")
+                        "DiffusionConfig's defaults with observations derived (width 96, 25 channels)")
     p.add_argument("--out", default="benchmarks/results/sampler.json")
     args = p.parse_args()
     torch.set_num_threads(args.threads)

@@ -39,13 +39,13 @@ def normal(v):
 def test_the_default_config_is_the_realistic_generator():
     cfg = DiffusionConfig()
     assert (cfg.unet.dim, cfg.normalizer, cfg.lr_schedule, cfg.loss.P_mean, cfg.sampler.S_max, cfg.batch_size,
-            cfg.lr) == (64, "standard", "cosine", -0.5, 5.0, 256, 1e-3)
+            cfg.lr) == (96, "standard", "cosine", -0.5, 5.0, 256, 1e-3)
     assert DEFAULT_FIT_STEPS == 8000
     # every other entry is as it was
     changed = {"unet", "loss", "sampler", "lr_schedule", "batch_size", "normalizer"}
     assert {k: v for k, v in normal(cfg.to_dict()).items() if k not in changed} == \
         {k: v for k, v in OLD_DEFAULTS.items() if k not in changed}
-    assert UNet1DConfig().dim == 64 and EDMLossConfig().P_mean == -0.5 and HeunSamplerConfig().S_max == 5.0
+    assert UNet1DConfig().dim == 96 and EDMLossConfig().P_mean == -0.5 and HeunSamplerConfig().S_max == 5.0
 
 
 def test_the_mamujoco_run_reads_its_generator_from_the_library_defaults():
@@ -55,7 +55,7 @@ def test_the_mamujoco_run_reads_its_generator_from_the_library_defaults():
     assert run.diffusion_fit_steps == DEFAULT_FIT_STEPS
     assert diffusion_config(run) == DiffusionConfig(horizon=run.seq_len + 1)  # one place holds the numbers
     assert (run.diffusion_width, run.diffusion_normalizer, run.diffusion_p_mean, run.sampler_churn_max) == \
-        (64, "standard", -0.5, 5.0)
+        (96, "standard", -0.5, 5.0)
 
 
 def test_from_data_builds_the_default():
@@ -115,11 +115,11 @@ def test_an_old_default_checkpoint_is_refused_by_a_default_model(tmp_path):
         new.load_state(load_checkpoint(path))
     msg = str(err.value)
     assert "\n" not in msg
-    for part in ("in ['unet', 'normalizer']", "unet.dim (checkpoint 16, model 64)",
+    for part in ("in ['unet', 'normalizer']", "unet.dim (checkpoint 16, model 96)",
                  "normalizer (checkpoint 'cdf', model 'standard')", "TrajectoryDiffusion.load(path)",
                  "DiffusionConfig.paper(horizon=...)"):
         assert part in msg, (part, msg)
-    with pytest.raises(ValueError, match=r"unet\.dim \(checkpoint 16, model 64\)"):
+    with pytest.raises(ValueError, match=r"unet\.dim \(checkpoint 16, model 96\)"):
         new.fit(steps=1, resume_from=path, progress=False)  # never a silent refit
     assert TrajectoryDiffusion.load(path).config == DiffusionConfig.paper(horizon=4, batch_size=8)
 

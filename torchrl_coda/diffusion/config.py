@@ -1,7 +1,7 @@
 """``DiffusionConfig``: everything that defines a trajectory diffusion model.
 
 The defaults are the generator that passes the MaMuJoCo realism checks (``docs/realism.md``):
-width 64, the z-score normaliser, a cosine learning-rate decay, ``P_mean`` -0.5, churn below
+width 96, the z-score normaliser, a cosine learning-rate decay, ``P_mean`` -0.5, churn below
 sigma 5, batches of 256 windows, fitted for :data:`~torchrl_coda.diffusion.fitting.DEFAULT_FIT_STEPS`
 (8000) steps. :meth:`DiffusionConfig.paper` gives the paper's settings (width 16, the CDF
 normaliser, a constant rate, ``P_mean`` -1.2, ``S_max`` 50, batches of 1000).
@@ -33,7 +33,7 @@ class DiffusionConfig:
 
     Attributes:
         horizon: H, time steps per trajectory (MaMuJoCo 20, polynomial games 1).
-        unet: denoiser architecture (width 64, 2 levels, kernel 3 by default; paper: width 16).
+        unet: denoiser architecture (width 96, 2 levels, kernel 3 by default; paper: width 16).
         loss: training-noise distribution (P_mean -0.5, P_std 1.2 by default; paper: P_mean -1.2).
         sampler: EDM Algorithm 2 settings (40 steps, sigma in [0.002, 80], rho 7, churn below
             sigma 5 by default; paper: below 50).

@@ -58,7 +58,7 @@ class UNet1DConfig:
             the paper's "condition embedding dimension").
     """
 
-    dim: int = 64
+    dim: int = 96
     dim_mults: tuple[int, ...] = (1, 2)
     kernel_size: int = 3
     emb_dim: int | None = None

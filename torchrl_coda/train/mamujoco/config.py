@@ -72,9 +72,10 @@ class MaMuJoCoTrainConfig:
         diffusion_p_mean: EDM's P_mean, the mean of the training ``ln sigma`` (``EDMLossConfig``'s
             default, -0.5). EDM's -1.2 is set for data of std 0.5; the z-scored windows have std ~1, and
             -0.5 = -1.2 + ln 2 trains at the same noise levels relative to the data.
-        diffusion_width: U-Net width (``UNet1DConfig``'s default, 64). The paper's "U-Net embedding 16"
-            learns little joint structure on 2HalfCheetah (one-step state error 1.47 data std); 64 is the
-            realism ablation's choice.
+        diffusion_width: U-Net width (``UNet1DConfig``'s default, 96). The paper's "U-Net embedding 16"
+            learns little joint structure on 2HalfCheetah (one-step state error 1.47 data std); 96 is the
+            realism ablation's choice (64 until it: 0.226 std on Replay and 0.291 on Poor, against 0.19
+            and 0.24 at 96).
         diffusion_observations: ``"derived"``: generate state, actions and reward, and derive each
             agent's observation from the state by MaMuJoCo's observation map (consistent by
             construction); ``"channels"``: generate observations as channels of their own (the paper's).
