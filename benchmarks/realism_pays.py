@@ -68,6 +68,8 @@ def main(argv=None) -> dict:
            "ratio_to_baseline_all_episodes": arms[f"{a.arm} (all episodes)"]["mean"] / base_mean if base_mean else None,
            "target_ratio": 0.9,
            "paired": paired_difference(matched["seed_means"], arms[a.baseline_arm]["seed_means"]),
+           "episode_returns": {str(k): v for k, v in new.items()},
+           "curves": {str(r["seed"]): [(e["step"], e["mean"]) for e in r["evals"]] for r in runs},
            "generator": runs[0].get("diffusion", {}).get("spec"),
            "pool_realism": [e.get("pool_realism") for r in runs for e in r.get("refreshes", [])],
            "commits": sorted({str((r.get("code") or {}).get("commit")) for r in runs})}
