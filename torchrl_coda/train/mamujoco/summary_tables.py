@@ -123,7 +123,7 @@ def critic_table(summary: dict, order: Sequence[str] = ARM_ORDER) -> str:
     """One row per (dataset, arm with a critic): the critic's on-policy value at the final evaluation's
     first states, ``min_k Q_k(s_0, π(s_0))``, against the discounted return of the same episodes, and the
     error ``Q − G`` (absolute and as a fraction of ``|G|``); means over seeds."""
-    head = ["dataset", "arm", "Q(s₀, π(s₀))", "discounted return from s₀", "Q − G", "(Q − G) / |G|"]
+    head = ["dataset", "arm", "Q(s₀, π(s₀))", "discounted return from s₀", "Q − G", "(Q − G) / ‖G‖"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for ds in datasets_of(summary):
         e = summary[ds]
