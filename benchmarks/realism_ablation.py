@@ -49,6 +49,8 @@ VARIANTS: dict[str, dict] = {
     # generate each window's first state and its one-step state differences instead of the states
     "std_w64_diff": {**_STD, "state_differences": True},
     "std_w64_levels3": {**_STD, "unet": {"dim": 64, "dim_mults": [1, 2, 4]}},
+    "std_w64_attn": {**_STD, "unet": {"dim": 64, "attention_heads": 4}},
+    "std_w64_b512": {**_STD, "batch_size": 512},
     "std_w64_8k": {**_STD, "fit_steps": 8000},
     # sampling only (the 8000-step model): no churn at all, or churn only below sigma = S_max, so that
     # the high-noise steps, where a window's mode is chosen, stay deterministic
@@ -91,6 +93,8 @@ CHANGES = {
     "std_w64_diff": "obs_derived_w64_standard + one-step state differences generated instead of states "
                     "(fitted on an AVX2-only EPYC beside other jobs: its seconds are not comparable)",
     "std_w64_levels3": "obs_derived_w64_standard + a third level (1, 2, 4)",
+    "std_w64_attn": "obs_derived_w64_standard + 4-head self-attention over time after the middle block",
+    "std_w64_b512": "obs_derived_w64_standard + batch 512 (twice the windows per step)",
     "std_w64_8k": "obs_derived_w64_standard + 8000 steps",
     "std_w64_8k_ode": "std_w64_8k sampled without churn",
     "std_w64_8k_smax5": "std_w64_8k sampled with churn below sigma 5 only",

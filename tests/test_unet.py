@@ -180,3 +180,28 @@ def test_cache_under_inference_mode_and_input_gradients_of_frozen_weights(genera
         model(xg, s).square().sum().backward()
         grads.append(xg.grad)
     torch.testing.assert_close(grads[0], grads[1], rtol=1e-4, atol=1e-4)
+
+
+def test_attention_block_starts_as_the_identity_and_mixes_time(generator):
+    """``attention_heads`` adds a residual self-attention block after the middle block: built, it is the
+    identity (zero output projection), so the network equals the convolution-only one with the same
+    weights; trained away from zero, every step reads the whole window in one layer."""
+    torch.manual_seed(0)
+    plain = TemporalUNet1D(5, 21, config=UNet1DConfig(dim=16))
+    torch.nn.init.normal_(plain.out.linear.weight)
+    attn = TemporalUNet1D(5, 21, config=UNet1DConfig(dim=16, attention_heads=4))
+    missing = attn.load_state_dict(plain.state_dict(), strict=False).missing_keys
+    assert sorted(missing) == sorted(f"mid_attn.{k}" for k in attn.mid_attn.state_dict())
+    x = torch.randn(3, 5, 21, generator=generator)
+    with torch.no_grad():
+        torch.testing.assert_close(attn(x, torch.ones(3)), plain(x, torch.ones(3)))
+        torch.nn.init.normal_(attn.mid_attn.proj.weight, std=0.1)
+        moved = attn(x, torch.ones(3))
+    assert (moved - plain(x, torch.ones(3))).abs().max() > 1e-3
+    # the block alone: the output at step 0 depends on the last step's input (one layer, no convolution)
+    block = attn.mid_attn
+    h = torch.randn(1, 11, 32, generator=generator, requires_grad=True)
+    block(h)[0, 0].sum().backward()
+    assert h.grad[0, -1].abs().sum() > 0
+    with pytest.raises(ValueError, match="attention_heads"):
+        UNet1DConfig(dim=16, attention_heads=5)  # 32 is not a multiple of 5

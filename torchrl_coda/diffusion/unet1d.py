@@ -2,7 +2,8 @@
 
 Convolutions run over time (kernel 3). A noise-level embedding, a learned positional embedding
 and an optional condition embedding are fused in one latent space and injected into every
-block through learned linear projections. Any horizon works, ``H = 1`` included: down-sampling
+block through learned linear projections (``UNet1DConfig.attention_heads`` adds self-attention over
+time after the middle block). Any horizon works, ``H = 1`` included: down-sampling
 is a stride-2 convolution and up-sampling restores the skip's exact length.
 
 The forward is written for small widths on CPUs, where a forward is dominated not by its
@@ -48,26 +49,34 @@ class UNet1DConfig:
     """Architecture of the temporal U-Net.
 
     Attributes:
-        dim: base width. Default 64, the MaMuJoCo realism ablation's (``docs/realism.md``): the
-            paper's "U-Net embedding" (32 for polynomial games, 16 for MaMuJoCo,
+        dim: base width. Default 96, the MaMuJoCo realism ablation's (``docs/realism.md``; 64
+            before): the paper's "U-Net embedding" (32 for polynomial games, 16 for MaMuJoCo,
             :meth:`~torchrl_coda.diffusion.config.DiffusionConfig.paper`) learns little joint
             structure over 49 MaMuJoCo channels.
         dim_mults: width multiplier of each resolution level ("U-Net blocks": 2 levels).
         kernel_size: temporal convolution kernel (odd).
         emb_dim: width of the fused noise/position/condition embedding (``None``: ``dim``,
             the paper's "condition embedding dimension").
+        attention_heads: heads of a self-attention block over time after the middle block
+            (:class:`TemporalSelfAttention`; 0, the default: none, a convolution-only U-Net as
+            the paper's). It must divide the middle block's width.
     """
 
     dim: int = 96
     dim_mults: tuple[int, ...] = (1, 2)
     kernel_size: int = 3
     emb_dim: int | None = None
+    attention_heads: int = 0
 
     def __post_init__(self):
         if self.kernel_size < 1 or self.kernel_size % 2 == 0:
             raise ValueError(f"UNet1DConfig.kernel_size must be odd and >= 1, got {self.kernel_size}")
         if self.dim < 1 or not self.dim_mults:
             raise ValueError("UNet1DConfig needs dim >= 1 and at least one level in dim_mults")
+        width = self.dim * self.dim_mults[-1]
+        if self.attention_heads < 0 or (self.attention_heads and width % self.attention_heads):
+            raise ValueError(f"UNet1DConfig.attention_heads must be >= 0 and divide the middle width {width}, "
+                             f"got {self.attention_heads}")
 
 
 def temporal_conv(
@@ -240,6 +249,35 @@ class Folded(NamedTuple):
         return Folded(*(t.detach() for t in self[:5]), self.centred)
 
 
+class TemporalSelfAttention(nn.Module):
+    """Multi-head self-attention over time, with a residual path (time-major ``[B, L, W]``)::
+
+        out = x + W_o softmax(Q K^T / sqrt(d)) V,   [Q, K, V] = W_qkv LayerNorm(x)
+
+    Every step reads every other step of its window in one layer, where the convolutions reach
+    ``k // 2`` steps per layer. ``W_o`` starts at zero, so a new block is the identity and the
+    network it joins starts as the convolution-only one.
+    """
+
+    def __init__(self, width: int, heads: int):
+        super().__init__()
+        if heads < 1 or width % heads:
+            raise ValueError(f"TemporalSelfAttention needs heads >= 1 dividing width {width}, got {heads}")
+        self.heads = heads
+        self.norm = nn.LayerNorm(width)
+        self.qkv = nn.Linear(width, 3 * width)
+        self.proj = nn.Linear(width, width)
+        nn.init.zeros_(self.proj.weight)
+        nn.init.zeros_(self.proj.bias)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        b, length, width = x.shape
+        qkv = self.qkv(self.norm(x)).view(b, length, 3, self.heads, width // self.heads)
+        q, k, v = qkv.permute(2, 0, 3, 1, 4)  # each [B, heads, L, d]
+        a = F.scaled_dot_product_attention(q, k, v)
+        return x + self.proj(a.transpose(1, 2).reshape(b, length, width))
+
+
 def _identity(t: torch.Tensor) -> torch.Tensor:
     return t
 
@@ -296,6 +334,7 @@ class TemporalUNet1D(nn.Module):
             self.downsample.append(nn.Identity() if last else TemporalConv(w, w, k, stride=2))
             w_prev = w
         self.mid = ResBlock1D(w_prev, w_prev, emb_dim, k)
+        self.mid_attn = TemporalSelfAttention(w_prev, config.attention_heads) if config.attention_heads else None
         self.up = nn.ModuleList()
         self.upconv = nn.ModuleList()
         for level in reversed(range(len(widths))):
@@ -375,6 +414,8 @@ class TemporalUNet1D(nn.Module):
             skips.append(h)
             h = down(h)
         h = self.mid(h, emb, None, next(folded))
+        if self.mid_attn is not None:
+            h = self.mid_attn(h)
         for block, upconv in zip(self.up, self.upconv):
             h = upconv(block(_upsample_cat(h, skips.pop()), emb, None, next(folded)))
         return norm_silu(h, self.out_norm)
