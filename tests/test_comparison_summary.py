@@ -150,9 +150,84 @@ def test_summary_command_writes_the_page(runs, tmp_path):
               "--runs", "maddpg_bc-none", "maddpg_bc-coda-auto"])
     text = page.read_text()
     assert "do not edit by hand" in text and "--page" in text
-    assert "+ CODA (λ auto) − MADDPG+BC" in text and "λ = 0.6" not in text
+    assert "+ CODA (λ auto) − MADDPG+BC" in text and "| + CODA (λ = 0.6) |" not in text  # no such column
+    assert "| primary: + CODA (λ = 0.6) − + unconditional diffusion | 2halfcheetah/Replay | not run |" in text
     assert "![bars](../res/bars.png)" in text and (out / "bars.png").exists() and (out / "paired.md").exists()
     saved = json.loads((out / "summary.json").read_text())
     assert {r["arm"] for r in saved["runs"]} == {"maddpg_bc-none", "maddpg_bc-coda-auto"}
     with pytest.raises(SystemExit):
         mod.main(["--out-dir", str(runs), "--results", str(out), "--datasets", "Poor"])
+
+
+def _group(dataset, mean_return, arms, paired=()):
+    return {"dataset": dataset, "dataset_mean_return": mean_return, "paired": list(paired),
+            "methods": {a: {"mean": m, "se": se, "final_returns": finals, "label": arm_label(a),
+                            "diagnostics": {"failed_episode_fraction": 0.1}} for a, (m, se, finals) in arms.items()}}
+
+
+def test_targets_are_measured_and_judged(runs):
+    from torchrl_coda.train.mamujoco.targets import headline, targets, targets_table
+
+    (runs / "no.vlt").mkdir()
+    (runs / "no.vlt" / "Replay.json").write_text(json.dumps({"return_mean": 100.0}))
+    summary = summarise(collect_runs(runs), q_reference=False)
+    rows = {(r["target"].split(":")[0], r["group"]): r for r in targets(summary)}
+    primary = rows[("primary", "2halfcheetah/Replay")]
+    # CODA 0.6 − unconditional: -5 on every seed, an interval that excludes 0 on the side opposite the paper's
+    assert primary["verdict"] == "met" and primary["detail"] == "direction: opposite"
+    # + unconditional − MADDPG+BC: -6 % (CI -8.5 … -3.5 %) straddles the -5 % margin: too wide to say
+    ni = rows[("non-inferiority", "2halfcheetah/Replay")]
+    assert ni["verdict"] == "not shown" and "-8.5 %" in ni["measured"]
+    assert rows[("adaptive λ", "2halfcheetah/Replay")]["verdict"] == "met"  # 112 against 90
+    assert "| **met** |" in targets_table(targets(summary))
+    assert headline(summary).startswith("+ CODA (λ = 0.6) − + unconditional diffusion on 2halfcheetah/Replay: -5.0 %")
+
+    # Medium with fixed λ arms, and 4Ant's go/no-go (hand-built groups: what summarise gives)
+    medium = _group("Medium", 1000.0, {"maddpg_bc-coda-auto": (1200.0, 5.0, [1195.0, 1205.0]),
+                                       "maddpg_bc-coda-0.3": (1210.0, 5.0, [1205.0, 1215.0]),
+                                       "maddpg_bc-coda-1": (1230.0, 5.0, [1225.0, 1235.0])})
+    ant = _group("Replay", 806.0, {"maddpg_bc-none": (990.0, 10.0, [980.0, 990.0, 1000.0])})
+    rows = targets({"2halfcheetah/Medium": medium, "4ant/Replay": ant})
+    near = next(r for r in rows if "best fixed" in r["target"])
+    assert near["verdict"] == "not met" and "-3.0 % against λ = 1" in near["measured"]  # 1200 vs 1230 of 1000
+    go = next(r for r in rows if r["target"].startswith("4Ant"))
+    assert go["verdict"] == "met" and "990.0 (95 % CI 947.0 … 1033.0)" in go["measured"]  # 990 ± 4.303 × 10
+    assert rows[0]["verdict"] == "not shown" and rows[0]["measured"] == "not run"  # no Replay primary pair
+    ant["methods"]["maddpg_bc-none"].update(mean=900.0)
+    assert next(r for r in targets({"4ant/Replay": ant}) if r["target"].startswith("4Ant"))["verdict"] == "not met"
+
+
+def test_summary_command_rewrites_the_marked_sections(runs, tmp_path):
+    import importlib.util
+    from pathlib import Path
+
+    from torchrl_coda.train.mamujoco.summary_tables import marker
+
+    spec = importlib.util.spec_from_file_location(
+        "mamujoco_summary", Path(__file__).resolve().parents[1] / "examples" / "mamujoco_summary.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    (begin, end), (hb, he) = marker("mamujoco-summary"), marker("mamujoco-headline")
+    results, readme = tmp_path / "results.md", tmp_path / "README.md"
+    results.write_text(f"# Results\n\nkept above\n\n{begin}\nold table\n{end}\n\nkept below\n")
+    readme.write_text(f"- **Results**: {hb}\nold headline\n{he}\n")
+    out = tmp_path / "res"
+    mod.main(["--out-dir", str(runs), "--results", str(out), "--results-section", str(results), "--headline", str(readme)])
+    text = results.read_text()
+    assert "kept above" in text and "kept below" in text and "old table" not in text
+    assert "| target | vault | measured | verdict | note |" in text and "6925.0 ± 72.9" in text
+    assert "old headline" not in readme.read_text() and "on 2halfcheetah/Replay" in readme.read_text()
+    assert (out / "targets.md").exists() and json.loads((out / "summary.json").read_text())["targets"]
+    readme.write_text("no markers\n")
+    with pytest.raises(SystemExit):  # refused before any work, naming the markers
+        mod.main(["--out-dir", str(runs), "--results", str(out), "--headline", str(readme)])
+
+
+def test_marked_part_keeps_its_list_item_indentation():
+    from torchrl_coda.train.mamujoco.summary_tables import marker, replace_marked
+
+    b, e = marker("x")
+    page = f"- item:\n  {b}\n  old\n  {e}\n- next\n"
+    assert replace_marked(page, "x", "line 1\n\nline 2\n") == f"- item:\n  {b}\n  line 1\n\n  line 2\n  {e}\n- next\n"
+    with pytest.raises(ValueError, match="x: end"):
+        replace_marked(f"{e}\n{b}\n", "x", "")  # in the wrong order

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from torchrl_coda.train.mamujoco.paper import PAPER_ARMS, PAPER_TABLE, direction, paper_difference
 from torchrl_coda.train.mamujoco.summary import ARM_ORDER, PAIRS, arm_label, arms_present, datasets_of
+from torchrl_coda.train.mamujoco.targets import targets, targets_table
 
 __all__ = ["markdown_table", "realism_table", "paired_table", "critic_table", "paper_table", "results_page"]
 
@@ -198,6 +199,10 @@ def results_page(summary: dict, command: str, figures: Sequence[str] = (), title
              "the same tasks: compare directions, not levels). The last two columns are the primary comparison, "
              "named in advance, and synthetic data's non-inferiority.", "",
              paper_table(summary), "",
+             "## Targets", "",
+             "Named before the grid ran (`torchrl_coda/train/mamujoco/targets.py`): met, not met, or not shown "
+             "(arms missing, fewer than 2 matched seeds, or an interval too wide to decide).", "",
+             targets_table(targets(summary)), "",
              "## Returns", "", markdown_table(summary, fractions=True), "",
              "## Paired differences over matched seeds", "",
              "Each seed's difference of final returns between two arms (same seed: same initialisation and "
@@ -226,3 +231,41 @@ def results_page(summary: dict, command: str, figures: Sequence[str] = (), title
                      f"{_num(t.get('wall_hours'), '{:.2f}')} |")
     lines += ["", "Code: " + (", ".join(f"`{c[:12]}`" for c in commits) if commits else "not recorded"), ""]
     return "\n".join(lines)
+
+
+def results_section(summary: dict, command: str, figures: Sequence[str] = ()) -> str:
+    """The comparison's part of ``docs/results.md``: the paper's table, the targets and the λ response.
+
+    Args:
+        summary: a :func:`~torchrl_coda.train.mamujoco.summary.summarise` result.
+        command: the command that wrote it.
+        figures: the λ-response figure (or others), relative to the page.
+    """
+    lines = [f"Written by `{command}`; do not edit by hand.", "",
+             "The paper's Table 1 beside ours (other datasets of the same tasks: compare directions, not levels):",
+             "", paper_table(summary), "", "The targets:", "", targets_table(targets(summary)), ""]
+    lines += [f"![{Path(f).stem}]({f})" for f in figures]
+    return "\n".join(lines).rstrip() + "\n"
+
+
+def marker(name: str) -> tuple[str, str]:
+    """The begin and end comments that bound a generated part of a Markdown page."""
+    return f"<!-- {name}: begin (generated) -->", f"<!-- {name}: end -->"
+
+
+def replace_marked(text: str, name: str, body: str) -> str:
+    """``text`` with what lies between :func:`marker` ``name``'s comments replaced by ``body`` (indented as
+    the begin comment is, so that a part inside a list item stays in it).
+
+    Raises:
+        ValueError: the page lacks the pair (naming both comments, to paste where the part belongs).
+    """
+    begin, end = marker(name)
+    if text.count(begin) != 1 or text.count(end) != 1 or text.index(begin) > text.index(end):
+        raise ValueError(f"the page needs one {begin!r} followed by one {end!r} around its generated {name!r} part")
+    before, rest = text.split(begin, 1)
+    after = rest.split(end, 1)[1]
+    indent = before[before.rfind("\n") + 1:]  # inside a list item: the part keeps the item's indentation
+    indent = indent if indent.isspace() else ""
+    lines = [indent + line if line else line for line in body.rstrip("\n").split("\n")]
+    return before + begin + "\n" + "\n".join(lines) + "\n" + indent + end + after

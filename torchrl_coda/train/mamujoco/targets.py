@@ -1,0 +1,172 @@
+"""The comparison's targets, named before the grid runs, each measured and judged from a summary.
+
+Every target reads :func:`~torchrl_coda.train.mamujoco.summary.summarise`'s groups and gives a verdict:
+
+* ``"met"`` / ``"not met"``: the measurement decides it;
+* ``"not shown"``: the arms are missing, there are fewer than 2 matched seeds, or the 95 % interval is
+  too wide to decide (non-inferiority: it straddles the margin).
+
+The targets (docs/results.md, "The next comparison"):
+
+1. **primary**: CODA λ = 0.6 − unconditional diffusion on 2HalfCheetah Replay. Resolved (met) when its
+   95 % seed-level t interval excludes 0, on either side; the side is read against the paper's.
+2. **non-inferiority of synthetic data**: on every vault, the lower bound of + unconditional − MADDPG+BC
+   is at least ``NON_INFERIORITY_MARGIN`` (−5 %) of the dataset's mean return.
+3. **the adaptive λ**: its mean is at least CODA λ = 0.6's on every vault, and on Medium within
+   ``NEAR_BEST`` (2 %) of the dataset mean of the best fixed λ's mean.
+4. **4Ant go/no-go**: MADDPG+BC on 4Ant Replay averages above ``FOUR_ANT_STANDING_RETURN`` (what the
+   untrained actors earn by standing still).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+from torchrl_coda.train.mamujoco.paired import t_quantile
+from torchrl_coda.train.mamujoco.paper import direction, paper_difference
+from torchrl_coda.train.mamujoco.summary import PAIRS, arm_label, datasets_of
+
+__all__ = ["PRIMARY", "NON_INFERIORITY_MARGIN", "NEAR_BEST", "FOUR_ANT_STANDING_RETURN", "targets",
+           "targets_table", "headline"]
+
+PRIMARY = ("2halfcheetah/Replay", *PAIRS[0])  # the group and the pair (a − b) named in advance
+NON_INFERIORITY_MARGIN = -0.05  # of the dataset's mean return
+NEAR_BEST = 0.02  # of the dataset's mean return
+FOUR_ANT_STANDING_RETURN = 974.0  # 4Ant Replay: the untrained actors standing still (docs/four-ant.md)
+
+NONE, DIFFUSION, AUTO, PAPER_LAMBDA = "maddpg_bc-none", "maddpg_bc-diffusion", "maddpg_bc-coda-auto", "maddpg_bc-coda-0.6"
+
+
+def _pct(x: float | None) -> str:
+    return "–" if x is None or math.isnan(x) else f"{100 * x:+.1f} %"
+
+
+def _pair(entry: dict, a: str, b: str) -> dict | None:
+    return next((p for p in entry.get("paired", []) if p["a"] == a and p["b"] == b), None)
+
+
+def _interval(p: dict) -> tuple[float | None, float | None, float | None]:
+    f = p["fraction_of_dataset_mean"]
+    low, high = f["ci_low"], f["ci_high"]
+    if low is None or math.isnan(low):
+        return f["mean"], None, None
+    return f["mean"], low, high
+
+
+def _measured(p: dict) -> str:
+    mean, low, high = _interval(p)
+    ci = "" if low is None else f" (95 % CI {_pct(low)} … {_pct(high)})"
+    return f"{_pct(mean)}{ci}, n = {p['n']} seeds"
+
+
+def _primary(summary: dict) -> dict:
+    group, a, b = PRIMARY
+    row = {"target": "primary: " + f"{arm_label(a)} − {arm_label(b)}", "group": group}
+    p = _pair(summary.get(group, {}), a, b)
+    if p is None:
+        return {**row, "measured": "not run", "verdict": "not shown", "detail": ""}
+    _, low, high = _interval(p)
+    if low is None:
+        return {**row, "measured": _measured(p), "verdict": "not shown", "detail": "fewer than 2 matched seeds"}
+    side = direction(low, high, paper_difference(group, a, b))
+    resolved = low > 0 or high < 0
+    return {**row, "measured": _measured(p), "verdict": "met" if resolved else "not met",
+            "detail": f"direction: {side}"}
+
+
+def _non_inferiority(summary: dict) -> list[dict]:
+    rows = []
+    for group in datasets_of(summary):
+        p = _pair(summary[group], DIFFUSION, NONE)
+        if p is None:
+            continue
+        _, low, high = _interval(p)
+        row = {"target": f"non-inferiority: {arm_label(DIFFUSION)} − {arm_label(NONE)} ≥ {_pct(NON_INFERIORITY_MARGIN)}",
+               "group": group, "measured": _measured(p)}
+        if low is None:
+            rows.append({**row, "verdict": "not shown", "detail": "fewer than 2 matched seeds"})
+        elif low >= NON_INFERIORITY_MARGIN:
+            rows.append({**row, "verdict": "met", "detail": "lower bound above the margin"})
+        elif high < NON_INFERIORITY_MARGIN:
+            rows.append({**row, "verdict": "not met", "detail": "the whole interval below the margin"})
+        else:
+            rows.append({**row, "verdict": "not shown", "detail": "the interval straddles the margin"})
+    return rows
+
+
+def _fixed_lambdas(methods: dict) -> dict[float, dict]:
+    out = {}
+    for arm, g in methods.items():
+        learner, method, *scale = arm.split("-", 2)
+        if learner == "maddpg_bc" and method == "coda" and scale and scale[0] != "auto":
+            out[float(scale[0])] = g
+    return out
+
+
+def _adaptive(summary: dict) -> list[dict]:
+    rows = []
+    for group in datasets_of(summary):
+        e = summary[group]
+        methods, ref = e["methods"], e.get("dataset_mean_return")
+        if AUTO not in methods:
+            continue
+        auto = methods[AUTO]
+        if PAPER_LAMBDA in methods:
+            gap = auto["mean"] - methods[PAPER_LAMBDA]["mean"]
+            rows.append({"target": f"adaptive λ: mean ≥ {arm_label(PAPER_LAMBDA)}'s", "group": group,
+                         "measured": f"{auto['mean']:.1f} vs {methods[PAPER_LAMBDA]['mean']:.1f} ({_pct(gap / ref if ref else None)})",
+                         "verdict": "met" if gap >= 0 else "not met", "detail": ""})
+        fixed = _fixed_lambdas(methods)
+        if e.get("dataset") == "Medium" and fixed and ref:
+            best = max(fixed, key=lambda lam: fixed[lam]["mean"])
+            gap = (auto["mean"] - fixed[best]["mean"]) / ref
+            rows.append({"target": f"adaptive λ: within {100 * NEAR_BEST:.0f} % of the best fixed λ", "group": group,
+                         "measured": f"{_pct(gap)} against λ = {best:g} (of {', '.join(f'{x:g}' for x in sorted(fixed))})",
+                         "verdict": "met" if gap >= -NEAR_BEST else "not met", "detail": ""})
+    return rows
+
+
+def _four_ant(summary: dict) -> dict | None:
+    e = summary.get("4ant/Replay")
+    if e is None or NONE not in e["methods"]:
+        return None
+    g = e["methods"][NONE]
+    finals = g["final_returns"]
+    n = len(finals)
+    ci = ""
+    if n >= 2 and not math.isnan(g["se"]):
+        t = t_quantile(0.975, n - 1)
+        ci = f" (95 % CI {g['mean'] - t * g['se']:.1f} … {g['mean'] + t * g['se']:.1f})"
+    failed = g["diagnostics"].get("failed_episode_fraction")
+    failed_text = "" if failed is None else f"; {100 * failed:.0f} % of episodes failed"
+    return {"target": f"4Ant go/no-go: {arm_label(NONE)} above {FOUR_ANT_STANDING_RETURN:.0f}", "group": "4ant/Replay",
+            "measured": f"{g['mean']:.1f}{ci}, n = {n} seeds{failed_text}",
+            "verdict": "not shown" if n < 3 else ("met" if g["mean"] > FOUR_ANT_STANDING_RETURN else "not met"),
+            "detail": "needs 3 seeds" if n < 3 else ""}
+
+
+def targets(summary: dict) -> list[dict]:
+    """Every target that the summary's arms allow, in the order above:
+    ``{"target", "group", "measured", "verdict", "detail"}``."""
+    rows = [_primary(summary), *_non_inferiority(summary), *_adaptive(summary)]
+    four_ant = _four_ant(summary)
+    return rows + ([four_ant] if four_ant else [])
+
+
+def targets_table(rows: Sequence[dict]) -> str:
+    """:func:`targets` as a Markdown table."""
+    lines = ["| target | vault | measured | verdict | note |", "|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['target']} | {r['group']} | {r['measured']} | **{r['verdict']}** | {r['detail'] or '–'} |")
+    return "\n".join(lines)
+
+
+def headline(summary: dict) -> str:
+    """One sentence for the README: the primary comparison and its verdict."""
+    r = _primary(summary)
+    if r["measured"] == "not run":
+        return f"The primary comparison ({r['target'][len('primary: '):]} on {r['group']}) has not run yet."
+    verdict = {"met": "resolved", "not met": "not resolved", "not shown": "not shown"}[r["verdict"]]
+    side = f"; {r['detail']}" if r["detail"] else ""
+    return f"{r['target'][len('primary: '):]} on {r['group']}: {r['measured']}: {verdict}{side}."
