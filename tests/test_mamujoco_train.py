@@ -270,3 +270,14 @@ def test_fit_watches_its_realism_and_a_model_of_another_spec_is_refused(tiny_vau
                               progress=False)
     with pytest.raises(ValueError, match="diffusion_observations"):
         tiny(tiny_vault, tmp_path, diffusion_observations="both")
+    # a model recorded before UNet1DConfig.attention_heads existed had none: it loads as attention_heads 0,
+    # and a recorded attention block is not the command's convolution-only network
+    record = cfg.model_path().with_suffix(".json")
+    saved = json.loads(record.read_text())
+    del saved["spec"]["diffusion"]["unet"]["attention_heads"]
+    record.write_text(json.dumps(saved))
+    assert not fit_or_load_diffusion(cfg, progress=False)[1]["fitted_now"]
+    saved["spec"]["diffusion"]["unet"]["attention_heads"] = 2
+    record.write_text(json.dumps(saved))
+    with pytest.raises(ValueError, match=r"attention_heads \(saved 2, asked 0\)"):
+        fit_or_load_diffusion(cfg, progress=False)

@@ -322,6 +322,14 @@ def test_checkpoint_of_another_configuration(model, episodes, tmp_path):
         three.fit(steps=1, resume_from=path, progress=False)
     # what the checkpoint says is rebuilt exactly by load()
     assert TrajectoryDiffusion.load(path).config == model.config
+    # a checkpoint saved before unet.attention_heads existed had no attention: it loads into the default
+    del state["config"]["unet"]["attention_heads"]
+    twin = TrajectoryDiffusion(model.layout, model.config)
+    twin.load_state(state)
+    assert twin.step == model.step
+    attn = TrajectoryDiffusion(model.layout, tiny(unet=UNet1DConfig(dim=model.config.unet.dim, attention_heads=2)))
+    with pytest.raises(ValueError, match=r"unet\.attention_heads \(checkpoint 0, model 2\)"):
+        attn.load_state(state)
 
 
 def test_truncated_or_corrupt_checkpoint(model, tmp_path):

@@ -444,7 +444,7 @@ class TrajectoryDiffusion(torch.nn.Module):
                 f"checkpoint layout {state.get('layout')} does not match this model's layout "
                 f"{self.layout.to_dict()}; load it with TrajectoryDiffusion.load(path) instead"
             )
-        ours, theirs = self.config.to_dict(), state.get("config") or {}
+        ours, theirs = self.config.to_dict(), _config_dict(state.get("config") or {})
         diff = [k for k in ARCHITECTURE_KEYS if k in theirs and _normal(theirs[k]) != _normal(ours[k])]
         if diff:
             detail = "; ".join(_differences({k: theirs[k] for k in diff}, {k: ours[k] for k in diff}))
@@ -472,6 +472,16 @@ def _layout_dict(d):
     """A checkpoint's layout as :meth:`TrajectoryLayout.to_dict` writes it now (``None`` if unreadable)."""
     try:
         return TrajectoryLayout(**d).to_dict()
+    except (TypeError, ValueError):
+        return d
+
+
+def _config_dict(d: dict) -> dict:
+    """A checkpoint's config as :meth:`DiffusionConfig.to_dict` writes it now: a field added after the
+    checkpoint was saved takes its default, which is what every such checkpoint was fitted with (e.g.
+    ``unet.attention_heads`` 0). Unreadable configs are returned as they are (and compared as such)."""
+    try:
+        return DiffusionConfig.from_dict(d).to_dict()
     except (TypeError, ValueError):
         return d
 

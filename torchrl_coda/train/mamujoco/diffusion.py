@@ -82,10 +82,15 @@ def fit_spec(cfg) -> dict:
             "seed": FIT_SEED}
 
 
+#: fit-spec fields added after models were saved without them, with the value that means what those
+#: models were fitted with (a model saved before ``attention_heads`` existed has no attention)
+ADDED_SPEC_FIELDS = {"diffusion.unet.attention_heads": 0}
+
+
 def _spec_differences(saved: dict, wanted: dict, prefix: str = "") -> list[str]:
     out = []
     for key in sorted(set(saved) | set(wanted)):
-        a, b = saved.get(key), wanted.get(key)
+        a, b = saved.get(key, ADDED_SPEC_FIELDS.get(prefix + key)), wanted.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
             out += _spec_differences(a, b, f"{prefix}{key}.")
         elif (list(a) if isinstance(a, tuple) else a) != (list(b) if isinstance(b, tuple) else b):
