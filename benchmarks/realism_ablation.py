@@ -74,6 +74,7 @@ VARIANTS: dict[str, dict] = {
                     "lr_schedule": "cosine", "loss": {"P_mean": -0.5}, "sampler": {"S_max": 5.0},
                     "report": "results/realism/{dataset}/realism.json"},
     "default_w96_steps80": {"reuse": "default_w96", "sampler": {"num_steps": 80}, "report": None},
+    "default_w96_steps20": {"reuse": "default_w96", "sampler": {"num_steps": 20}, "report": None},
 }
 
 
@@ -107,6 +108,7 @@ CHANGES = {
     "default_w64": "std_w64_8k_cosine_smax5 + P_mean -0.5 (the default until width 96, fitted by mamujoco_fit_diffusion.py)",
     "default_w96": "default_w64 at width 96 (fitted by mamujoco_fit_diffusion.py --diffusion-width 96; two fits side by side)",
     "default_w96_steps80": "default_w96 sampled with 80 Heun steps",
+    "default_w96_steps20": "default_w96 sampled with 20 Heun steps (39 network calls, half of 40's cost)",
 }
 
 SEEDS = (0, 1, 2)  # each variant's report: 1000 windows from each seed; the table shows the mean
