@@ -262,6 +262,14 @@ def fit_flops(config: DiffusionConfig, channels: int, steps: int) -> float:
     return float(counter.get_total_flops()) * steps
 
 
+def variant_flops(name: str, v: dict) -> float:
+    """The fit FLOPs of a variant's model (:func:`fit_flops`; a ``reuse`` row's are its parent's), stored in ``v``."""
+    if "fit_flops" not in v:
+        config, fit = variant_config(name)
+        v["fit_flops"] = fit_flops(config, 25 if fit["observations"] == "derived" else 49, v["fit_steps"])
+    return v["fit_flops"]
+
+
 def width_scaling(results: dict, targets=(0.15, 0.10)) -> dict | None:
     """A power law ``error = c * FLOPs^b`` through the width lineage's (fit FLOPs, state error), and the
     fit FLOPs it extrapolates to for each target error (``None`` with fewer than two rows).
@@ -274,9 +282,7 @@ def width_scaling(results: dict, targets=(0.15, 0.10)) -> dict | None:
     if len(rows) < 2:
         return None
     for name, v in rows:
-        if "fit_flops" not in v:
-            config, fit = variant_config(name)
-            v["fit_flops"] = fit_flops(config, 25 if fit["observations"] == "derived" else 49, fit["fit_steps"])
+        variant_flops(name, v)
     xs = [math.log(v["fit_flops"]) for _, v in rows]
     ys = [math.log(v["headline_mean"]["state_error"]) for _, v in rows]
     mx, my = sum(xs) / len(xs), sum(ys) / len(ys)
@@ -302,15 +308,16 @@ TABLE_START, TABLE_END = "<!-- realism ablation table: written by benchmarks/rea
 
 def table_markdown(results: dict) -> str:
     """The ablation as a markdown table, one row per variant in the order of :data:`VARIANTS`."""
-    head = "| variant | change | fit steps x batch | width | fit (s, 1 thread) | " + " | ".join(c[1] for c in COLUMNS) + " |"
-    lines = [head, "|" + "---|" * (5 + len(COLUMNS))]
+    head = ("| variant | change | fit steps x batch | width | fit TFLOP | fit (s, 1 thread) | "
+            + " | ".join(c[1] for c in COLUMNS) + " |")
+    lines = [head, "|" + "---|" * (6 + len(COLUMNS))]
     for name in [n for n in VARIANTS if n in results["variants"]]:
         v = results["variants"][name]
         cfg, head_numbers = v["config"], v["headline_mean"]
         cells = [fmt.format(head_numbers[k]) if head_numbers.get(k) is not None else "–" for k, _, fmt in COLUMNS]
         change = CHANGES.get(name, "")
         lines.append(f"| `{name}` | {change} | {v['fit_steps']} x {cfg['batch_size']} | {cfg['unet']['dim']} "
-                     f"| {v['fit_seconds']:.0f} | " + " | ".join(cells) + " |")
+                     f"| {variant_flops(name, v) / 1e12:.0f} | {v['fit_seconds']:.0f} | " + " | ".join(cells) + " |")
     scale = results.get("scale")
     if scale:
         lines += ["", f"For scale, on the held-out windows: \"the state stays where it is\" is {scale['state_stays']:.2f} std "
@@ -363,19 +370,28 @@ def plot_ablation(results: dict, path: Path) -> None:
     plt.close(fig)
     scaling = results.get("width_scaling")
     if scaling:
-        plot_compute_curve(scaling, path.with_name(path.stem + "_compute.png"))
+        plot_compute_curve(scaling, path.with_name(path.stem + "_compute.png"), results)
 
 
-def plot_compute_curve(scaling: dict, path: Path) -> None:
-    """The width lineage's state error against fit FLOPs, with its power law extrapolated to the new bar."""
+def plot_compute_curve(scaling: dict, path: Path, results: dict | None = None) -> None:
+    """The width lineage's state error against fit FLOPs, with its power law extrapolated to the new bar,
+    and (given ``results``) every other fitted row of the standard recipe as a grey point: a lever below
+    the line buys more physics per FLOP than width does."""
     import math
 
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.5, 4.2))
+    fig, ax = plt.subplots(figsize=(7.5, 4.6))
     for flops, err, width in scaling["points"]:
         ax.plot(flops, err, "o", color="C0")
         ax.annotate(f"width {width}", (flops, err), fontsize=8, xytext=(4, 4), textcoords="offset points")
+    for name, v in (results or {}).get("variants", {}).items():
+        standard = v["config"].get("normalizer") == "standard"
+        if name in scaling["rows"] or name not in VARIANTS or "reuse" in VARIANTS[name] or not standard:
+            continue
+        flops, err = variant_flops(name, v), v["headline_mean"]["state_error"]
+        ax.plot(flops, err, "s", color="0.5", ms=4)
+        ax.annotate(name, (flops, err), fontsize=6, color="0.35", xytext=(4, -8), textcoords="offset points")
     lo = min(p[0] for p in scaling["points"])
     hi = max([lo * 2] + [f for f in scaling["flops_for"].values() if f])
     xs = [lo * (hi / lo) ** (i / 50) for i in range(51)]
@@ -383,7 +399,7 @@ def plot_compute_curve(scaling: dict, path: Path) -> None:
             label=f"power law through the points: error ∝ FLOPs^{scaling['exponent']:.2f}")
     for target, color in (("0.15", "orange"), ("0.1", "red")):
         ax.axhline(float(target), color=color, ls=":", lw=1, label=f"{target} std")
-    ax.set(xscale="log", yscale="log", xlabel="fit FLOPs (4000 steps x 256 windows, forward + backward)",
+    ax.set(xscale="log", yscale="log", xlabel="fit FLOPs (steps x one step's forward + backward)",
            ylabel="one-step state error (data std)", title="Replay: error against fit compute (width lineage)")
     ax.legend(fontsize=8)
     fig.tight_layout()

@@ -109,3 +109,31 @@ def test_collect_steps_benchmark_quick(tmp_path):
         # the same TD3 update, less the second critic in the actor loss (TD3's actor loss reads Q_1 only)
         assert 0.8 * e["baseline"]["update_flops"] < e["current"]["update_flops"] < e["baseline"]["update_flops"]
         assert e["speedup_current_over_baseline"] > 0
+
+
+def test_realism_ablation_table_counts_each_rows_fit_flops(tmp_path):
+    """The ablation's table gives every row its fit FLOPs (a reused model's are its parent's) and the
+    compute plot draws the width lineage with the other rows beside it."""
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    try:
+        import realism_ablation as ra
+    finally:
+        sys.path.pop(0)
+
+    def row(name, error):
+        config, fit = ra.variant_config(name)
+        return {"config": config.to_dict(), "fit_steps": fit["fit_steps"], "fit_seconds": 1.0,
+                "headline_mean": {"state_error": error}}
+
+    results = {"variants": {n: row(n, e) for n, e in (("obs_derived_w64_standard", 0.24), ("std_w96", 0.18),
+                                                      ("std_w64_attn", 0.21), ("std_w64_8k_smax5", 0.23),
+                                                      ("std_w64_8k", 0.21))}}
+    table = ra.table_markdown(results)
+    attn = results["variants"]["std_w64_attn"]["fit_flops"]
+    assert attn > results["variants"]["obs_derived_w64_standard"]["fit_flops"]  # the attention block's share
+    assert f"| 4000 x 256 | 64 | {attn / 1e12:.0f} | 1 | 0.210 |" in table
+    assert results["variants"]["std_w64_8k_smax5"]["fit_flops"] == results["variants"]["std_w64_8k"]["fit_flops"]
+    scaling = ra.width_scaling(results)
+    assert scaling["rows"] == ["obs_derived_w64_standard", "std_w96"] and scaling["exponent"] < 0
+    ra.plot_compute_curve(scaling, tmp_path / "compute.png", results)
+    assert (tmp_path / "compute.png").stat().st_size > 10_000
