@@ -7,7 +7,8 @@ batch stream on one thread, then samples 1000 unguided windows from each of the 
 :func:`torchrl_coda.realism.realism_report` on them (physics re-simulation, reward, observation
 map, temporal statistics, novelty against 5 held-out episodes). Results are appended to the JSON
 as they finish (resumable: a variant already in the JSON is skipped, a fit interrupted midway
-resumes from its checkpoint under ``--runs``); ``--plot`` draws the error against fit seconds.
+resumes from its checkpoint under ``--runs``; processes may run side by side, each row is merged into
+the file as it is when the row finishes); ``--plot`` draws the error against fit seconds.
 Variants are named overrides of :data:`BASE` (``VARIANTS``); ``--list`` prints them.
 """
 
@@ -24,6 +25,7 @@ from pathlib import Path
 import torch
 
 from torchrl_coda import DiffusionConfig, TrajectoryDiffusion
+from torchrl_coda.checkpoint import atomic_write_json
 
 #: the model ``mamujoco_train.py`` fitted before the ablation (width 16, 3000 x 256, all 49 channels)
 BASE = {"horizon": 21, "unet": {"dim": 16}, "batch_size": 256, "lr": 1e-3, "fit_steps": 3000, "observations": "channels"}
@@ -51,6 +53,7 @@ VARIANTS: dict[str, dict] = {
     "std_w64_levels3": {**_STD, "unet": {"dim": 64, "dim_mults": [1, 2, 4]}},
     "std_w64_attn": {**_STD, "unet": {"dim": 64, "attention_heads": 4}},
     "std_w64_b512": {**_STD, "batch_size": 512},
+    "std_w96_attn": {**_STD, "unet": {"dim": 96, "attention_heads": 4}},
     "std_w64_8k": {**_STD, "fit_steps": 8000},
     # sampling only (the 8000-step model): no churn at all, or churn only below sigma = S_max, so that
     # the high-noise steps, where a window's mode is chosen, stay deterministic
@@ -96,6 +99,7 @@ CHANGES = {
     "std_w64_levels3": "obs_derived_w64_standard + a third level (1, 2, 4)",
     "std_w64_attn": "obs_derived_w64_standard + 4-head self-attention over time after the middle block",
     "std_w64_b512": "obs_derived_w64_standard + batch 512 (twice the windows per step)",
+    "std_w96_attn": "std_w96 + 4-head self-attention over time after the middle block",
     "std_w64_8k": "obs_derived_w64_standard + 8000 steps",
     "std_w64_8k_ode": "std_w64_8k sampled without churn",
     "std_w64_8k_smax5": "std_w64_8k sampled with churn below sigma 5 only",
@@ -145,11 +149,14 @@ def main(argv=None) -> None:
     p.add_argument("--out", default="benchmarks/results/realism_ablation.json", help="results JSON")
     p.add_argument("--list", action="store_true", help="print the variants and exit")
     p.add_argument("--fit-only", action="store_true", help="fit (or finish fitting) the variants, report nothing")
-    p.add_argument("--plot", default="benchmarks/results/realism_ablation.png",
-                   help="PNG of the error against fit seconds (written after every variant)")
-    p.add_argument("--docs", default="docs/realism.md",
-                   help="markdown page whose ablation table (between its markers) is rewritten from the JSON")
+    p.add_argument("--plot", default=None,
+                   help="PNG of the error against fit seconds (default: the --out JSON's name with .png)")
+    p.add_argument("--docs", default=None,
+                   help="markdown page whose ablation table (between its markers) is rewritten from the JSON "
+                        "(default: docs/realism.md for Replay, the page's vault; none for another vault)")
     args = p.parse_args(argv)
+    args.plot = args.plot or str(Path(args.out).with_suffix(".png"))
+    docs = args.docs or ("docs/realism.md" if args.dataset == "Replay" else None)
     if args.list:
         for name in VARIANTS:
             print(name, json.dumps(variant_config(name)[0].to_dict()["unet"]), VARIANTS[name])
@@ -195,7 +202,6 @@ def main(argv=None) -> None:
             reference = RealismReference.from_transitions(train, held_out, horizon=BASE["horizon"],
                                                           observation_index=mamujoco_observation_index())
             simulator = MuJoCoSimulator("HalfCheetah", "2x3")
-            results["scale"] = naive_predictors(reference)
         model = TrajectoryDiffusion.load(path)
         model.config = dataclasses.replace(model.config, sampler=config.sampler)  # a variant may sample differently
         fit_seconds = json.loads(timing.read_text())["fit_seconds"]
@@ -208,21 +214,26 @@ def main(argv=None) -> None:
                                       reference, simulator=simulator) for seed in SEEDS]
             headlines, summary = [r.headline() for r in reports], reports[0].summary()
         mean = {k: sum(h[k] for h in headlines) / len(headlines) for k in headlines[0] if headlines[0][k] is not None}
-        results["variants"][name] = {"overrides": VARIANTS[name], "config": model.config.to_dict(),
-                                     "observations": fit["observations"], "fit_steps": fit["fit_steps"],
-                                     "fit_seconds": fit_seconds, "seeds": list(SEEDS), "headlines": headlines,
-                                     "headline_mean": mean, "failures": _failures(mean),
-                                     "report": summary, "from_report": None if given is None else given["_path"]}
-        results["machine"] = {"cpu": _cpu_name(), "threads": 1, "matmul_gflops": _matmul_rate()}
-        results["variants"][name]["machine"] = results["machine"]  # rows may come from different machines
+        machine = {"cpu": _cpu_name(), "threads": 1, "matmul_gflops": _matmul_rate()}
+        row = {"overrides": VARIANTS[name], "config": model.config.to_dict(),
+               "observations": fit["observations"], "fit_steps": fit["fit_steps"],
+               "fit_seconds": fit_seconds, "seeds": list(SEEDS), "headlines": headlines,
+               "headline_mean": mean, "failures": _failures(mean),
+               "report": summary, "from_report": None if given is None else given["_path"],
+               "machine": machine}  # rows may come from different machines
+        # merged into the file as it is now: another ablation process beside this one may have added rows
+        results = json.loads(out.read_text()) if out.exists() else {"variants": {}}
+        results["variants"][name], results["machine"], results["scale"] = row, machine, naive_predictors(reference)
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(results, indent=1))
+        atomic_write_json(out, results)
         print(name, json.dumps({k: round(v, 4) for k, v in mean.items()}), f"fit {fit_seconds:.0f} s", flush=True)
     if results["variants"] and not args.fit_only:
+        results = json.loads(out.read_text()) if out.exists() else results
         results["width_scaling"] = width_scaling(results)
-        out.write_text(json.dumps(results, indent=1))
+        atomic_write_json(out, results)
         plot_ablation(results, Path(args.plot))
-        write_table(results, Path(args.docs))
+        if docs:
+            write_table(results, Path(docs))
 
 
 #: one recipe (obs_derived_w64_standard: 4000 x 256, constant lr) at increasing widths: the compute curve
@@ -400,7 +411,7 @@ def plot_compute_curve(scaling: dict, path: Path, results: dict | None = None) -
     for target, color in (("0.15", "orange"), ("0.1", "red")):
         ax.axhline(float(target), color=color, ls=":", lw=1, label=f"{target} std")
     ax.set(xscale="log", yscale="log", xlabel="fit FLOPs (steps x one step's forward + backward)",
-           ylabel="one-step state error (data std)", title="Replay: error against fit compute (width lineage)")
+           ylabel="one-step state error (data std)", title="Replay: error against fit compute (blue: the width lineage, grey: other rows)")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
