@@ -14,7 +14,8 @@ from torchrl_coda.diffusion.fitting import DEFAULT_FIT_STEPS
 from torchrl_coda.diffusion.model import load_checkpoint
 
 OLD_DEFAULTS = {
-    "horizon": 20, "unet": {"dim": 16, "dim_mults": [1, 2], "kernel_size": 3, "emb_dim": None},
+    # (attention_heads: a field added later, whose default 0 is the network as it was)
+    "horizon": 20, "unet": {"dim": 16, "dim_mults": [1, 2], "kernel_size": 3, "emb_dim": None, "attention_heads": 0},
     "loss": {"P_mean": -1.2, "P_std": 1.2, "sigma_min": 0.002, "sigma_max": 80.0},
     "sampler": {"num_steps": 40, "sigma_min": 0.002, "sigma_max": 80.0, "rho": 7.0, "S_churn": 80.0, "S_min": 0.05,
                 "S_max": 50.0, "S_noise": 1.003},
@@ -46,6 +47,7 @@ def test_the_default_config_is_the_realistic_generator():
     assert {k: v for k, v in normal(cfg.to_dict()).items() if k not in changed} == \
         {k: v for k, v in OLD_DEFAULTS.items() if k not in changed}
     assert UNet1DConfig().dim == 96 and EDMLossConfig().P_mean == -0.5 and HeunSamplerConfig().S_max == 5.0
+    assert UNet1DConfig().attention_heads == 0  # no attention unless asked: the paper's convolution-only U-Net
 
 
 def test_the_mamujoco_run_reads_its_generator_from_the_library_defaults():
