@@ -49,10 +49,10 @@ def main(argv=None) -> dict:
                    "(default: no page)")
     p.add_argument("--results-section", default=None, metavar="PAGE",
                    help="also rewrite the paper's table, the targets and the λ response between PAGE's "
-                        "'mamujoco-summary' markers, e.g. docs/results.md")
+                        "'mamujoco-summary' markers, e.g. docs/results.md (default: none)")
     p.add_argument("--headline", default=None, metavar="PAGE",
                    help="also rewrite the primary comparison's one-line verdict between PAGE's 'mamujoco-headline' "
-                        "markers, e.g. README.md")
+                        "markers, e.g. README.md (default: none)")
     p.add_argument("--at", type=int, default=None,
                    help="read every run at its evaluation of this update (default: each run's last)")
     p.add_argument("--runs", nargs="+", default=None, metavar="ARM",
