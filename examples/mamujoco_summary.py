@@ -16,7 +16,7 @@ targets, each measured: met, not met or not shown),
 actions against updates, beside the dataset's Monte-Carlo return-to-go) and ``summary.json`` (all of
 it, per seed and per episode, with the CODA and learner diagnostics). ``--page`` also writes the
 three tables and the figures as one Markdown page (never edited by hand); ``--results-section
-docs/results.md`` rewrites the paper's table, the targets and the λ response between that page's
+docs/results.md`` rewrites the paper's table, the targets, the paired CIs and the λ response between that page's
 ``mamujoco-summary`` markers, and ``--headline README.md`` the primary comparison's verdict between its
 ``mamujoco-headline`` markers.
 """
@@ -48,7 +48,7 @@ def main(argv=None) -> dict:
     p.add_argument("--page", default=None, help="also write the results page here, e.g. docs/comparison.md "
                    "(default: no page)")
     p.add_argument("--results-section", default=None, metavar="PAGE",
-                   help="also rewrite the paper's table, the targets and the λ response between PAGE's "
+                   help="also rewrite the paper's table, the targets, the paired CIs and the λ response between PAGE's "
                         "'mamujoco-summary' markers, e.g. docs/results.md (default: none)")
     p.add_argument("--headline", default=None, metavar="PAGE",
                    help="also rewrite the primary comparison's one-line verdict between PAGE's 'mamujoco-headline' "

@@ -216,6 +216,7 @@ def test_summary_command_rewrites_the_marked_sections(runs, tmp_path):
     text = results.read_text()
     assert "kept above" in text and "kept below" in text and "old table" not in text
     assert "| target | vault | measured | verdict | note |" in text and "6925.0 ± 72.9" in text
+    assert "| 2halfcheetah/Replay | + CODA (λ auto) − MADDPG+BC | 3 | 11.0 ± 0.6 |" in text  # the paired CIs
     assert "old headline" not in readme.read_text() and "on 2halfcheetah/Replay" in readme.read_text()
     assert (out / "targets.md").exists() and json.loads((out / "summary.json").read_text())["targets"]
     readme.write_text("no markers\n")

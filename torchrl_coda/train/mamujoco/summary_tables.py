@@ -15,7 +15,8 @@ from torchrl_coda.train.mamujoco.paper import PAPER_ARMS, PAPER_TABLE, direction
 from torchrl_coda.train.mamujoco.summary import ARM_ORDER, PAIRS, arm_label, arms_present, datasets_of
 from torchrl_coda.train.mamujoco.targets import targets, targets_table
 
-__all__ = ["markdown_table", "realism_table", "paired_table", "critic_table", "paper_table", "results_page"]
+__all__ = ["markdown_table", "realism_table", "paired_table", "critic_table", "paper_table", "results_page",
+           "results_section", "marker", "replace_marked"]
 
 
 def _fmt(m, se):
@@ -234,7 +235,8 @@ def results_page(summary: dict, command: str, figures: Sequence[str] = (), title
 
 
 def results_section(summary: dict, command: str, figures: Sequence[str] = ()) -> str:
-    """The comparison's part of ``docs/results.md``: the paper's table, the targets and the λ response.
+    """The comparison's part of ``docs/results.md``: the paper's table, the targets, the paired differences
+    and the λ response.
 
     Args:
         summary: a :func:`~torchrl_coda.train.mamujoco.summary.summarise` result.
@@ -243,7 +245,9 @@ def results_section(summary: dict, command: str, figures: Sequence[str] = ()) ->
     """
     lines = [f"Written by `{command}`; do not edit by hand.", "",
              "The paper's Table 1 beside ours (other datasets of the same tasks: compare directions, not levels):",
-             "", paper_table(summary), "", "The targets:", "", targets_table(targets(summary)), ""]
+             "", paper_table(summary), "", "The targets:", "", targets_table(targets(summary)), "",
+             "The paired differences over matched seeds (95 % t intervals, n − 1 degrees of freedom):", "",
+             paired_table(summary), ""]
     lines += [f"![{Path(f).stem}]({f})" for f in figures]
     return "\n".join(lines).rstrip() + "\n"
 
