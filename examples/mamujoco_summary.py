@@ -85,14 +85,15 @@ def main(argv=None) -> dict:
     (out / "realism.md").write_text(realism_table(summary) + "\n")
     (out / "critic.md").write_text(critic_table(summary) + "\n")
     (out / "paper.md").write_text(paper_table(summary) + "\n")
-    (out / "targets.md").write_text(targets_table(targets(summary)) + "\n")
+    judged = targets(summary)
+    (out / "targets.md").write_text(targets_table(judged) + "\n")
     plot_bars(summary, out / "bars.png")
     plot_curves(summary, out / "curves.png")
     plot_critic(summary, out / "critic.png")
     figures = list(FIGURES) + (["lambda.png"] if plot_lambda_response(summary, out / "lambda.png") else [])
     keys = ("dataset", "arm", "learner", "method", "seed", "final_return", "final_returns", "path", "code")
     runs_brief = [{**{k: r.get(k) for k in keys}, "arm": arm_of(r)} for r in runs]
-    atomic_write_json(out / "summary.json", {"groups": summary, "runs": runs_brief, "targets": targets(summary)})
+    atomic_write_json(out / "summary.json", {"groups": summary, "runs": runs_brief, "targets": judged})
     command = ("python examples/mamujoco_summary.py " + shlex.join(argv if argv is not None else sys.argv[1:])).strip()
     if args.page:
         page = Path(args.page)

@@ -191,3 +191,17 @@ def _check_value_types(cls, d: dict, prefix: str) -> None:
         if not ok:
             want = base + (" or None" if optional else "")
             raise TypeError(f"{prefix}.{f.name} must be {want}, got {v!r} ({type(v).__name__}); fix its value")
+
+
+def as_written_now(d: dict) -> dict:
+    """A saved config dict (a checkpoint's, a fit record's) as :meth:`DiffusionConfig.to_dict` writes it now.
+
+    A field added after the dict was saved takes its default, which is what the saved model was built
+    with: new fields default to the behaviour before them (e.g. ``unet.attention_heads`` 0). A dict that
+    does not parse is returned as it is, to be compared (and reported) as such.
+    """
+    try:
+        return DiffusionConfig.from_dict(d).to_dict()
+    except (TypeError, ValueError):
+        return d
+

@@ -24,7 +24,7 @@ from torchrl_coda.data.keys import TransitionKeys
 from torchrl_coda.data.normalization import make_normalizer
 from torchrl_coda.data.state_differences import StateDifferences, WindowCodec
 from torchrl_coda.data.trajectories import TrajectoryLayout, gather_windows
-from torchrl_coda.diffusion.config import DiffusionConfig
+from torchrl_coda.diffusion.config import DiffusionConfig, as_written_now
 from torchrl_coda.diffusion.distributed import fit_distributed
 from torchrl_coda.diffusion.ema import make_ema
 from torchrl_coda.diffusion.fit_data import channel_windows, flat_transitions
@@ -444,7 +444,7 @@ class TrajectoryDiffusion(torch.nn.Module):
                 f"checkpoint layout {state.get('layout')} does not match this model's layout "
                 f"{self.layout.to_dict()}; load it with TrajectoryDiffusion.load(path) instead"
             )
-        ours, theirs = self.config.to_dict(), _config_dict(state.get("config") or {})
+        ours, theirs = self.config.to_dict(), as_written_now(state.get("config") or {})
         diff = [k for k in ARCHITECTURE_KEYS if k in theirs and _normal(theirs[k]) != _normal(ours[k])]
         if diff:
             detail = "; ".join(_differences({k: theirs[k] for k in diff}, {k: ours[k] for k in diff}))
@@ -472,16 +472,6 @@ def _layout_dict(d):
     """A checkpoint's layout as :meth:`TrajectoryLayout.to_dict` writes it now (``None`` if unreadable)."""
     try:
         return TrajectoryLayout(**d).to_dict()
-    except (TypeError, ValueError):
-        return d
-
-
-def _config_dict(d: dict) -> dict:
-    """A checkpoint's config as :meth:`DiffusionConfig.to_dict` writes it now: a field added after the
-    checkpoint was saved takes its default, which is what every such checkpoint was fitted with (e.g.
-    ``unet.attention_heads`` 0). Unreadable configs are returned as they are (and compared as such)."""
-    try:
-        return DiffusionConfig.from_dict(d).to_dict()
     except (TypeError, ValueError):
         return d
 

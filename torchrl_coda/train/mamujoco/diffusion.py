@@ -40,7 +40,7 @@ from torchrl_coda.checkpoint import (
     read_json_or_none,
 )
 from torchrl_coda.data.datasets import open_vault
-from torchrl_coda.diffusion.config import DiffusionConfig
+from torchrl_coda.diffusion.config import DiffusionConfig, as_written_now
 from torchrl_coda.diffusion.fitting import FitDiverged
 from torchrl_coda.diffusion.loss import EDMLossConfig
 from torchrl_coda.diffusion.model import TrajectoryDiffusion
@@ -82,15 +82,16 @@ def fit_spec(cfg) -> dict:
             "seed": FIT_SEED}
 
 
-#: fit-spec fields added after models were saved without them, with the value that means what those
-#: models were fitted with (a model saved before ``attention_heads`` existed has no attention)
-ADDED_SPEC_FIELDS = {"diffusion.unet.attention_heads": 0}
+def _fitted_as_now(diffusion: dict) -> dict:
+    """A saved spec's ``diffusion`` entry as :func:`fit_spec` writes it now (fields added since take their
+    defaults: :func:`~torchrl_coda.diffusion.config.as_written_now`)."""
+    return {k: v for k, v in as_written_now(diffusion).items() if k not in SAMPLING_ONLY}
 
 
 def _spec_differences(saved: dict, wanted: dict, prefix: str = "") -> list[str]:
     out = []
     for key in sorted(set(saved) | set(wanted)):
-        a, b = saved.get(key, ADDED_SPEC_FIELDS.get(prefix + key)), wanted.get(key)
+        a, b = saved.get(key), wanted.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
             out += _spec_differences(a, b, f"{prefix}{key}.")
         elif (list(a) if isinstance(a, tuple) else a) != (list(b) if isinstance(b, tuple) else b):
@@ -105,6 +106,8 @@ def check_fit_spec(path: Path, saved: dict | None, wanted: dict) -> None:
             f"the diffusion model {path} records no fit spec (fitted by an older version, whose defaults "
             "differ): delete it (and its .json) to refit, or pass another --diffusion-path"
         )
+    if isinstance(saved.get("diffusion"), dict):
+        saved = {**saved, "diffusion": _fitted_as_now(saved["diffusion"])}
     diff = _spec_differences(saved, wanted)
     if diff:
         raise ValueError(

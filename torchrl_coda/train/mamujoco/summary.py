@@ -288,6 +288,11 @@ def paired_differences(methods: dict, dataset_mean: float | None = None, pairs=P
     return out
 
 
+def pair_of(entry: dict, a: str, b: str) -> dict | None:
+    """The paired difference ``a − b`` of a summary group (:func:`paired_differences`), or ``None``."""
+    return next((p for p in entry.get("paired", []) if p["a"] == a and p["b"] == b), None)
+
+
 def _run_seconds(run: dict) -> float:
     return sum(run["seconds"].get(k) or 0.0 for k in ("setup", "train", "eval", "pool_realism"))
 

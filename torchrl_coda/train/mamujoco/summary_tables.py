@@ -12,7 +12,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from torchrl_coda.train.mamujoco.paper import PAPER_ARMS, PAPER_TABLE, direction, paper_difference
-from torchrl_coda.train.mamujoco.summary import ARM_ORDER, PAIRS, arm_label, arms_present, datasets_of
+from torchrl_coda.train.mamujoco.summary import ARM_ORDER, PAIRS, arm_label, arms_present, datasets_of, pair_of
+from torchrl_coda.train.mamujoco.targets import percent as _pct
 from torchrl_coda.train.mamujoco.targets import targets, targets_table
 
 __all__ = ["markdown_table", "realism_table", "paired_table", "critic_table", "paper_table", "results_page",
@@ -47,10 +48,6 @@ def markdown_table(summary: dict, order: Sequence[str] = ARM_ORDER, fractions: b
             cells.append("–" if g is None else f"{_fmt(g['mean'], g['se'])} (n={len(g['final_returns'])}{pct}{fail})")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
-
-
-def _pct(x):
-    return "–" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:+.1f} %"
 
 
 def _num(x, fmt="{:.3f}"):
@@ -140,10 +137,6 @@ def critic_table(summary: dict, order: Sequence[str] = ARM_ORDER) -> str:
     return "\n".join(lines)
 
 
-def _pair(entry: dict, a: str, b: str) -> dict | None:
-    return next((p for p in entry.get("paired", []) if p["a"] == a and p["b"] == b), None)
-
-
 def paper_table(summary: dict) -> str:
     """The paper's Table 1 in its shape (task × dataset × MADDPG+BC, + diffusion, CODA), ours beside it (the
     arms present) with our adaptive-λ column, then the primary difference (CODA λ 0.6 − unconditional) and + unconditional −
@@ -165,7 +158,7 @@ def paper_table(summary: dict) -> str:
         paper = PAPER_TABLE.get(f"{task}/{ds}", {})
         cells += [("–" if m not in paper else f"{paper[m][0]:.1f} ± {paper[m][1]:.1f}") for m in PAPER_ARMS]
         for a, b in pairs:
-            p, theirs = _pair(e, a, b), paper_difference(f"{task}/{ds}", a, b)
+            p, theirs = pair_of(e, a, b), paper_difference(f"{task}/{ds}", a, b)
             if p is None:
                 cells.append("–")
                 continue

@@ -25,10 +25,10 @@ from collections.abc import Sequence
 
 from torchrl_coda.train.mamujoco.paired import t_quantile
 from torchrl_coda.train.mamujoco.paper import direction, paper_difference
-from torchrl_coda.train.mamujoco.summary import PAIRS, arm_label, datasets_of
+from torchrl_coda.train.mamujoco.summary import PAIRS, arm_label, datasets_of, pair_of
 
 __all__ = ["PRIMARY", "NON_INFERIORITY_MARGIN", "NEAR_BEST", "FOUR_ANT_STANDING_RETURN", "targets",
-           "targets_table", "headline"]
+           "targets_table", "headline", "percent"]
 
 PRIMARY = ("2halfcheetah/Replay", *PAIRS[0])  # the group and the pair (a − b) named in advance
 NON_INFERIORITY_MARGIN = -0.05  # of the dataset's mean return
@@ -38,12 +38,9 @@ FOUR_ANT_STANDING_RETURN = 974.0  # 4Ant Replay: the untrained actors standing s
 NONE, DIFFUSION, AUTO, PAPER_LAMBDA = "maddpg_bc-none", "maddpg_bc-diffusion", "maddpg_bc-coda-auto", "maddpg_bc-coda-0.6"
 
 
-def _pct(x: float | None) -> str:
+def percent(x: float | None) -> str:
+    """``+1.2 %`` for 0.012 (``–`` for ``None`` or nan)."""
     return "–" if x is None or math.isnan(x) else f"{100 * x:+.1f} %"
-
-
-def _pair(entry: dict, a: str, b: str) -> dict | None:
-    return next((p for p in entry.get("paired", []) if p["a"] == a and p["b"] == b), None)
 
 
 def _interval(p: dict) -> tuple[float | None, float | None, float | None]:
@@ -56,14 +53,14 @@ def _interval(p: dict) -> tuple[float | None, float | None, float | None]:
 
 def _measured(p: dict) -> str:
     mean, low, high = _interval(p)
-    ci = "" if low is None else f" (95 % CI {_pct(low)} … {_pct(high)})"
-    return f"{_pct(mean)}{ci}, n = {p['n']} seeds"
+    ci = "" if low is None else f" (95 % CI {percent(low)} … {percent(high)})"
+    return f"{percent(mean)}{ci}, n = {p['n']} seeds"
 
 
 def _primary(summary: dict) -> dict:
     group, a, b = PRIMARY
     row = {"target": "primary: " + f"{arm_label(a)} − {arm_label(b)}", "group": group}
-    p = _pair(summary.get(group, {}), a, b)
+    p = pair_of(summary.get(group, {}), a, b)
     if p is None:
         return {**row, "measured": "not run", "verdict": "not shown", "detail": ""}
     _, low, high = _interval(p)
@@ -78,11 +75,11 @@ def _primary(summary: dict) -> dict:
 def _non_inferiority(summary: dict) -> list[dict]:
     rows = []
     for group in datasets_of(summary):
-        p = _pair(summary[group], DIFFUSION, NONE)
+        p = pair_of(summary[group], DIFFUSION, NONE)
         if p is None:
             continue
         _, low, high = _interval(p)
-        row = {"target": f"non-inferiority: {arm_label(DIFFUSION)} − {arm_label(NONE)} ≥ {_pct(NON_INFERIORITY_MARGIN)}",
+        row = {"target": f"non-inferiority: {arm_label(DIFFUSION)} − {arm_label(NONE)} ≥ {percent(NON_INFERIORITY_MARGIN)}",
                "group": group, "measured": _measured(p)}
         if low is None:
             rows.append({**row, "verdict": "not shown", "detail": "fewer than 2 matched seeds"})
@@ -115,14 +112,14 @@ def _adaptive(summary: dict) -> list[dict]:
         if PAPER_LAMBDA in methods:
             gap = auto["mean"] - methods[PAPER_LAMBDA]["mean"]
             rows.append({"target": f"adaptive λ: mean ≥ {arm_label(PAPER_LAMBDA)}'s", "group": group,
-                         "measured": f"{auto['mean']:.1f} vs {methods[PAPER_LAMBDA]['mean']:.1f} ({_pct(gap / ref if ref else None)})",
+                         "measured": f"{auto['mean']:.1f} vs {methods[PAPER_LAMBDA]['mean']:.1f} ({percent(gap / ref if ref else None)})",
                          "verdict": "met" if gap >= 0 else "not met", "detail": ""})
         fixed = _fixed_lambdas(methods)
         if e.get("dataset") == "Medium" and fixed and ref:
             best = max(fixed, key=lambda lam: fixed[lam]["mean"])
             gap = (auto["mean"] - fixed[best]["mean"]) / ref
             rows.append({"target": f"adaptive λ: within {100 * NEAR_BEST:.0f} % of the best fixed λ", "group": group,
-                         "measured": f"{_pct(gap)} against λ = {best:g} (of {', '.join(f'{x:g}' for x in sorted(fixed))})",
+                         "measured": f"{percent(gap)} against λ = {best:g} (of {', '.join(f'{x:g}' for x in sorted(fixed))})",
                          "verdict": "met" if gap >= -NEAR_BEST else "not met", "detail": ""})
     return rows
 
