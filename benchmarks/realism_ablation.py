@@ -99,7 +99,7 @@ CHANGES = {
     "std_w64_levels3": "obs_derived_w64_standard + a third level (1, 2, 4)",
     "std_w64_attn": "obs_derived_w64_standard + 4-head self-attention over time after the middle block",
     "std_w64_b512": "obs_derived_w64_standard + batch 512 (twice the windows per step)",
-    "std_w96_attn": "std_w96 + 4-head self-attention over time after the middle block",
+    "std_w96_attn": "std_w96 + 4-head self-attention over time after the middle block (fitted in three sittings beside other jobs: its seconds count the last 2000 steps only)",
     "std_w64_8k": "obs_derived_w64_standard + 8000 steps",
     "std_w64_8k_ode": "std_w64_8k sampled without churn",
     "std_w64_8k_smax5": "std_w64_8k sampled with churn below sigma 5 only",
