@@ -91,6 +91,26 @@ def test_sampler_benchmark_quick(tmp_path):
     assert 0 < close["max_abs_diff_normalised"] < 0.5 and close["max_abs_diff_channel_mean"] < 0.1
 
 
+def test_fit_step_benchmark_quick(tmp_path):
+    """benchmarks/fit_step.py times the generator's fit step with both training convolutions against
+    the FLOP floor, after checking that their gradients agree."""
+    out = tmp_path / "fit_step.json"
+    proc = subprocess.run(
+        [sys.executable, str(REPO / "benchmarks" / "fit_step.py"), "--batch", "4", "--steps", "1", "--repeats", "2",
+         "--out", str(out)],
+        cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True, timeout=timeout(180),
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    r = json.loads(out.read_text())
+    assert set(r["rows"]) == {"im2col", "conv2d"} and r["network"] == {"width": 96, "channels": 25, "horizon": 21,
+                                                                       "batch": 4}
+    assert r["gradient_relative_difference"] < 1e-4
+    assert r["step_gflop"] > 0 and len(r["matmul_rates_gflops"]) == 2
+    for row in r["rows"].values():
+        assert len(row["repeats"]) == 2 and row["floor_ratio_wall"] > 0 and row["seconds_per_step"] > 0
+    assert len(r["conv2d_over_im2col_cpu"]["per_round"]) == 2
+
+
 def test_collect_steps_benchmark_quick(tmp_path):
     out = tmp_path / "collect_steps.json"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}

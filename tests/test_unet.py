@@ -205,3 +205,47 @@ def test_attention_block_starts_as_the_identity_and_mixes_time(generator):
     assert h.grad[0, -1].abs().sum() > 0
     with pytest.raises(ValueError, match="attention_heads"):
         UNet1DConfig(dim=16, attention_heads=5)  # 32 is not a multiple of 5
+
+
+@pytest.mark.parametrize("kernel_size", [3, 5])
+@pytest.mark.parametrize("stride", [1, 2])
+@pytest.mark.parametrize("length", [2, 3, 4, 11, 21])
+def test_training_convolution_is_the_convolution_and_its_gradient(kernel_size, stride, length, generator):
+    """With a gradient needed on the CPU, temporal_conv runs as stacked time shifts times the weight
+    (unet1d._ShiftedLinear): the same values as conv1d (zero padding, the stride's output length),
+    and a backward that gradcheck accepts, with and without a bias."""
+    import torch.nn.functional as F
+
+    from torchrl_coda.diffusion import unet1d
+
+    x = torch.randn(3, length, 4, generator=generator, dtype=torch.float64, requires_grad=True)
+    w = torch.randn(6, kernel_size * 4, generator=generator, dtype=torch.float64, requires_grad=True)
+    b = torch.randn(6, generator=generator, dtype=torch.float64, requires_grad=True)
+    want = F.conv1d(x.transpose(1, 2), w.view(6, kernel_size, 4).permute(0, 2, 1), b, stride=stride,
+                    padding=kernel_size // 2).transpose(1, 2)
+    got = unet1d.temporal_conv(x, w, b, kernel_size, stride)
+    assert got.grad_fn is not None and "ShiftedLinear" in type(got.grad_fn).__name__
+    torch.testing.assert_close(got, want)
+    assert torch.autograd.gradcheck(lambda *a: unet1d._ShiftedLinear.apply(*a, kernel_size, stride), (x, w, b))
+    assert torch.autograd.gradcheck(lambda *a: unet1d._ShiftedLinear.apply(*a, None, kernel_size, stride), (x, w))
+    with torch.no_grad():  # the sampling path (conv2d) gives the same values
+        torch.testing.assert_close(unet1d.temporal_conv(x, w, b, kernel_size, stride), want)
+
+
+def test_both_training_convolutions_give_the_same_gradients(monkeypatch, generator):
+    """CPU_TRAINING_CONV picks the kernel a fit's backward runs, never its maths."""
+    from torchrl_coda.diffusion import unet1d
+
+    new, _ = _random_pair(*CASES[4])
+    channels, horizon, cond_dim, _ = CASES[4]
+    cond = torch.randn(4, cond_dim, generator=generator)
+    x = torch.randn(4, channels, horizon, generator=generator)
+    sigma = torch.tensor([0.1, 0.5, 2.0, 10.0])
+    grads = {}
+    for backend in ("im2col", "conv2d"):
+        monkeypatch.setattr(unet1d, "CPU_TRAINING_CONV", backend)
+        new.zero_grad()
+        (new(x, sigma, cond) - x.flip(0)).square().sum().backward()
+        grads[backend] = torch.cat([p.grad.flatten() for p in new.parameters()])
+    torch.testing.assert_close(grads["im2col"], grads["conv2d"], rtol=1e-4, atol=1e-4)
+    assert grads["im2col"].abs().sum() > 0

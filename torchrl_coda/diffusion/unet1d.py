@@ -29,7 +29,8 @@ formulation (``benchmarks/reference_unet.py`` holds it; the tests compare the tw
 When the weights need gradients (fitting), the forward takes the variants that are cheaper to
 differentiate: LayerNorm's own kernel (it ignores the channel mean, so no centring), SiLU and
 adds out of place (in-place ops on the convolutions' views would copy in the backward), one
-``cat`` for the up-sampling. Parameter names and shapes are unchanged, so every checkpoint keeps
+``cat`` for the up-sampling, and on the CPU the convolutions as one matrix product of the stacked
+time shifts (:data:`CPU_TRAINING_CONV`: conv2d's backward reorders its channels-last operands). Parameter names and shapes are unchanged, so every checkpoint keeps
 loading; outputs equal the plain formulation's to float rounding (about 1e-7 relative).
 """
 
@@ -79,6 +80,13 @@ class UNet1DConfig:
                              f"got {self.attention_heads}")
 
 
+#: how :func:`temporal_conv` runs on the CPU when a gradient is needed (fitting): ``"im2col"``, the
+#: stacked time shifts times the weight (:class:`_ShiftedLinear`: its backward is two matrix products,
+#: about 10 % faster per fit step than conv2d's on the width-96 network, ``benchmarks/fit_step.py``),
+#: or ``"conv2d"`` (the sampling path's kernel). Without a gradient, and on other devices, conv2d.
+CPU_TRAINING_CONV = "im2col"
+
+
 def temporal_conv(
     x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None, kernel_size: int, stride: int = 1
 ) -> torch.Tensor:
@@ -89,15 +97,73 @@ def temporal_conv(
     image ``[B, W_in, 1, L]`` and the tap-major weight ``[W_out, k * W_in]`` as the channels-last
     kernel ``[W_out, W_in, 1, k]``: both are views, ``conv2d`` runs its native channels-last
     kernel and its channels-last result is the time-major ``[B, ceil(L / stride), W_out]``.
-    For ``k = 1`` or ``L = 1`` only the centre tap sees data: one linear layer.
+    For ``k = 1`` or ``L = 1`` only the centre tap sees data: one linear layer. On the CPU with a
+    gradient needed, the same sum runs as one matrix product of the stacked shifts
+    (:data:`CPU_TRAINING_CONV`, :class:`_ShiftedLinear`).
     """
     w_in = x.shape[2]
     if kernel_size == 1 or x.shape[1] == 1:
         w = weight.narrow(1, (kernel_size // 2) * w_in, w_in)
         return F.linear(x[:, ::stride], w, bias)
+    if (CPU_TRAINING_CONV == "im2col" and x.device.type == "cpu"
+            and (_needs_grad(x) or _needs_grad(weight) or (bias is not None and _needs_grad(bias)))):
+        return _ShiftedLinear.apply(x, weight, bias, kernel_size, stride)
     w = weight.view(weight.shape[0], 1, kernel_size, w_in).permute(0, 3, 1, 2)
     y = F.conv2d(x.unsqueeze(1).permute(0, 3, 1, 2), w, bias, stride=(1, stride), padding=(0, kernel_size // 2))
     return y.permute(0, 2, 3, 1).flatten(1, 2)
+
+
+def _tap_range(j: int, kernel_size: int, stride: int, length: int, out_len: int) -> tuple[int, int, int]:
+    """Output steps ``[lo, hi)`` whose tap ``j`` reads inside ``[0, length)``, and the first input step read."""
+    shift = j - kernel_size // 2  # output step t reads input step stride t + shift
+    lo = (max(0, -shift) + stride - 1) // stride  # the first t with stride t + shift >= 0
+    hi = min(out_len, (length - 1 - shift) // stride + 1) if length - 1 - shift >= 0 else 0
+    return lo, max(hi, lo), stride * lo + shift
+
+
+class _ShiftedLinear(torch.autograd.Function):
+    """:func:`temporal_conv` as ``cols @ W^T + b``, ``cols [B, L_out, k W_in]`` the stacked time shifts.
+
+    The backward is two matrix products (``dW = g^T cols``, ``dcols = g W``) and ``k`` shifted
+    adds of ``dcols`` into ``dx``: on the CPU cheaper than conv2d's backward, which reorders its
+    channels-last operands. Saves ``cols`` (``k`` times the input) instead of the input.
+    """
+
+    @staticmethod
+    def forward(ctx, x, weight, bias, kernel_size: int, stride: int):
+        b, length, w_in = x.shape
+        out_len = (length - 1) // stride + 1
+        cols = x.new_empty(b, out_len, kernel_size, w_in)
+        ranges = [_tap_range(j, kernel_size, stride, length, out_len) for j in range(kernel_size)]
+        for j, (lo, hi, first) in enumerate(ranges):
+            cols[:, :lo, j].zero_()
+            cols[:, hi:, j].zero_()
+            if hi > lo:
+                cols[:, lo:hi, j] = x[:, first: first + stride * (hi - lo - 1) + 1: stride]
+        flat = cols.view(b * out_len, kernel_size * w_in)
+        y = torch.addmm(bias, flat, weight.t()) if bias is not None else torch.mm(flat, weight.t())
+        ctx.save_for_backward(flat, weight)
+        ctx.shape, ctx.ranges, ctx.stride, ctx.has_bias = (b, length, w_in, out_len, kernel_size), ranges, stride, bias is not None
+        return y.view(b, out_len, weight.shape[0])
+
+    @staticmethod
+    def backward(ctx, grad):
+        flat, weight = ctx.saved_tensors
+        b, length, w_in, out_len, kernel_size = ctx.shape
+        g = grad.reshape(b * out_len, weight.shape[0])
+        need_x, need_w, need_b = ctx.needs_input_grad[:3]
+        grad_x = grad_w = grad_b = None
+        if need_w:
+            grad_w = torch.mm(g.t(), flat)
+        if need_b and ctx.has_bias:
+            grad_b = g.sum(0)
+        if need_x:
+            dcols = torch.mm(g, weight).view(b, out_len, kernel_size, w_in)
+            grad_x = grad.new_zeros(b, length, w_in)
+            for j, (lo, hi, first) in enumerate(ctx.ranges):
+                if hi > lo:
+                    grad_x[:, first: first + ctx.stride * (hi - lo - 1) + 1: ctx.stride] += dcols[:, lo:hi, j]
+        return grad_x, grad_w, grad_b, None, None
 
 
 class TemporalConv(nn.Module):
