@@ -9,7 +9,8 @@ datasets) and writes to ``--results``: ``table.md`` (evaluation return at update
 each run's last, mean ± s.e. over seeds, beside each dataset's mean return), ``paired.md`` (paired
 differences over matched seeds with 95 % t intervals), ``realism.md`` (each synthetic arm's pool
 realism, λ and generation cost), ``critic.md`` (the critic's on-policy value error at the final
-evaluation's first states), ``paper.md`` (the paper's Table 1 beside ours, with the directions), ``targets.md`` (the comparison's
+evaluation's first states), ``lambda_rules.md`` (the λ that other rules would have chosen in the adaptive
+rounds, replayed on their recorded probes, beside the fixed-λ arms' returns), ``paper.md`` (the paper's Table 1 beside ours, with the directions), ``targets.md`` (the comparison's
 targets, each measured: met, not met or not shown),
 ``lambda.png`` (return, pool likelihood and realism against a fixed λ, where two or more ran), ``bars.png`` (returns as a fraction of the dataset mean),
 ``curves.png`` (evaluation return against updates), ``critic.png`` (mean Q on dataset and policy
@@ -33,8 +34,9 @@ from torchrl_coda.checkpoint import atomic_write_json
 from torchrl_coda.cli import ArgumentParser, user_errors
 from torchrl_coda.train.mamujoco.summary import arm_of, collect_runs, summarise
 from torchrl_coda.train.mamujoco.summary_plots import plot_bars, plot_critic, plot_curves, plot_lambda_response
-from torchrl_coda.train.mamujoco.summary_tables import (critic_table, markdown_table, paired_table, paper_table,
-                                                         realism_table, replace_marked, results_page, results_section)
+from torchrl_coda.train.mamujoco.summary_tables import (critic_table, lambda_rules_table, markdown_table, paired_table,
+                                                         paper_table, realism_table, replace_marked, results_page,
+                                                         results_section)
 from torchrl_coda.train.mamujoco.targets import headline, targets, targets_table
 
 FIGURES = ("bars.png", "curves.png", "critic.png")
@@ -83,6 +85,7 @@ def main(argv=None) -> dict:
     (out / "table.md").write_text(table + "\n")
     (out / "paired.md").write_text(paired_table(summary) + "\n")
     (out / "realism.md").write_text(realism_table(summary) + "\n")
+    (out / "lambda_rules.md").write_text(lambda_rules_table(summary) + "\n")
     (out / "critic.md").write_text(critic_table(summary) + "\n")
     (out / "paper.md").write_text(paper_table(summary) + "\n")
     judged = targets(summary)

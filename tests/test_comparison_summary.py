@@ -232,3 +232,49 @@ def test_marked_part_keeps_its_list_item_indentation():
     assert replace_marked(page, "x", "line 1\n\nline 2\n") == f"- item:\n  {b}\n  line 1\n\n  line 2\n  {e}\n- next\n"
     with pytest.raises(ValueError, match="x: end"):
         replace_marked(f"{e}\n{b}\n", "x", "")  # in the wrong order
+
+
+def test_lambda_rules_replayed_on_the_recorded_probes():
+    """Other λ rules judged on the adaptive rounds' own probes: the rule in force reproduces the
+    rounds' choices; a tighter realism tolerance and the knee rule pick smaller λ where the likelihood
+    saturates; a probe that stopped at a collapse (shorter lists) is read as far as it went."""
+    from torchrl_coda.train.mamujoco.lambda_rules import IN_FORCE, replay_rule, rule_replay
+
+    grid = [0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0]
+    saturating = {"guidance_scale": 3.0, "grid": grid, "log_likelihood": [-7.5, -6.9, -5.6, -2.1, -0.01, -0.03, -0.25],
+                  "realism": [0.186, 0.184, 0.183, 0.192, 0.232, 0.231, 0.267]}
+    assert replay_rule(saturating, "max", 0.25, 0.25) == 3.0  # 0.232 <= 1.25 x 0.186 + 1e-3 and <= 0.25
+    assert replay_rule(saturating, "max", 0.10, 0.25) == 1.0  # 0.232 > 1.1 x 0.186: 3 refused
+    assert replay_rule(saturating, "knee", 0.25, 0.25, 0.9) == 3.0  # -2.1 is 73 % of the gain, -0.01 100 %
+    assert replay_rule(saturating, "knee", 0.25, 0.25, 0.7) == 1.0
+    stopped = {"guidance_scale": 1.0, "grid": grid, "log_likelihood": [-3.0, -2.0, -1.0, -2.9],
+               "realism": [0.2, 0.2, 0.2, 0.2]}
+    assert replay_rule(stopped, "max", 0.25, 0.25) == 0.3  # the likelihood's maximum over the probed part
+    assert replay_rule({"guidance_scale": None}, "max", 0.25, 0.25) is None  # an unguided pool has no probe
+    with pytest.raises(ValueError, match="family"):
+        replay_rule(saturating, "median", 0.25, 0.25)
+    with pytest.raises(ValueError, match="fraction"):
+        replay_rule(saturating, "knee", 0.25, 0.25, 0.0)
+    out = rule_replay([saturating, {"guidance_scale": None}, {**saturating, "guidance_scale": 3.0}])
+    assert out[IN_FORCE]["chosen"] == [3.0, 3.0] and out["_recorded"]["matches_recorded"] is True
+    assert out["max, tolerance 0.1"]["counts"] == {"1": 2} and out["max, tolerance 0.1"]["median"] == 1.0
+    assert rule_replay([{"guidance_scale": 0.6}]) is None  # fixed-λ rounds are not probed
+
+
+def test_lambda_rules_table_sets_the_replay_beside_the_fixed_arms(tmp_path):
+    from torchrl_coda.train.mamujoco.summary_tables import lambda_rules_table
+
+    grid = [0.0, 0.3, 1.0, 3.0]
+    probe = {"grid": grid, "log_likelihood": [-7.0, -5.0, -2.0, -0.01], "realism": [0.2, 0.2, 0.21, 0.24]}
+    for seed in range(2):
+        _run(tmp_path, "maddpg_bc-coda-auto", seed, 50.0, "auto",
+             [{**_refresh(3.0, 0.2, -1.0), **probe}, {**_refresh(3.0, 0.2, -1.0), **probe}])
+        for scale, final in (("0.3", 80.0), ("1", 70.0 + seed)):
+            _run(tmp_path, f"maddpg_bc-coda-{scale}", seed, final, scale, [_refresh(float(scale), 0.2, -2.0)])
+    summary = summarise(collect_runs(tmp_path), q_reference=False)
+    table = lambda_rules_table(summary)
+    assert "**2halfcheetah/Replay** (4 adaptive rounds over 2 seed(s); auto's return 50.0 ± 0.0)" in table
+    assert "| max, tolerance 0.25 (in force) | 3: 4 | 3 |" in table
+    assert "| max, tolerance 0.1 | 1: 4 | 1 |" in table  # 0.24 > 1.1 x 0.2: 3 refused
+    assert "| fixed λ | 0.3 | 1 |" in table and "| return (seeds) | 80.0 ± 0.0 (2) | 70.5 ± 0.5 (2) |" in table
+    assert lambda_rules_table({}) == "No adaptive rounds."

@@ -58,6 +58,8 @@ FIT_SEED = 12345  # weight initialisation and batch stream: the same model which
 REPORT_WINDOWS = 1000
 #: the adaptive lambda's cap on a probe's state error (data std): the 0.25 bar it was frozen with
 ADAPTIVE_REALISM_MAX = 0.25
+#: and on its ratio to the unguided probe's: admissible up to (1 + this) times λ = 0's reading
+ADAPTIVE_REALISM_TOLERANCE = 0.25
 
 
 def diffusion_config(cfg) -> DiffusionConfig:
@@ -338,7 +340,7 @@ def adaptive_scale(model: TrajectoryDiffusion, judge, unguided: float | None = N
         return AdaptiveScale()
     reference, simulator = judge
     realism = PhysicsRealism(simulator, model.layout, reference.state_std, reference.state_constant)
-    return AdaptiveScale(realism=realism, realism_tolerance=0.25, realism_max=ADAPTIVE_REALISM_MAX,
+    return AdaptiveScale(realism=realism, realism_tolerance=ADAPTIVE_REALISM_TOLERANCE, realism_max=ADAPTIVE_REALISM_MAX,
                          realism_unguided=unguided)
 
 

@@ -24,6 +24,7 @@ from pathlib import Path
 
 from torchrl_coda.checkpoint import read_json_or_none
 from torchrl_coda.train.mamujoco.config import arm_name
+from torchrl_coda.train.mamujoco.lambda_rules import rule_replay
 from torchrl_coda.train.mamujoco.paired import paired_difference, seeds_to_finals
 
 __all__ = ["collect_runs", "mean_se", "dataset_mean_return", "discounted_return_to_go", "dataset_q_reference", "summarise",
@@ -234,6 +235,7 @@ def summarise(runs: Sequence[dict], at: int | None = None, q_reference: bool = T
                 "guidance_scales": sorted({str(r["config"]["guidance_scale"]) for r in rs}),
                 "chosen_guidance_scales": _refresh_values(rs, "guidance_scale"),
                 "lambda_binding": lambda_binding([e for r in rs for e in r.get("refreshes", [])]),
+                "lambda_rule_replay": rule_replay([e for r in rs for e in r.get("refreshes", [])]),
                 "pool_realism": {k: _pool_realism_mean(rs, k) for k in POOL_REALISM_KEYS},
                 "failed_episode_fraction": (sum(x < FAILED_FRACTION * ref for x in episodes) / len(episodes)
                                             if ref and episodes else None),

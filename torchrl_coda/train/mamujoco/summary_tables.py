@@ -97,6 +97,37 @@ def realism_table(summary: dict, order: Sequence[str] = ARM_ORDER) -> str:
     return "\n".join(lines)
 
 
+def lambda_rules_table(summary: dict) -> str:
+    """Per dataset with adaptive rounds: how often each λ was chosen by each rule of
+    :data:`~torchrl_coda.train.mamujoco.lambda_rules.RULES`, replayed on the rounds' recorded probes,
+    beside the returns of the fixed-λ arms (the evidence a rule is set against)."""
+    lines = []
+    for ds in datasets_of(summary):
+        e = summary[ds]
+        auto = e["methods"].get("maddpg_bc-coda-auto")
+        replay = auto and auto["diagnostics"].get("lambda_rule_replay")
+        if not replay:
+            continue
+        fixed = sorted((float(m.rsplit("-", 1)[1]), g) for m, g in e["methods"].items()
+                       if m.startswith("maddpg_bc-coda-") and m != "maddpg_bc-coda-auto")
+        rounds = len(replay["_recorded"]["chosen"])
+        lines += [f"**{ds}** ({rounds} adaptive rounds over {len(auto['seeds'])} seed(s); "
+                  f"auto's return {_fmt(auto['mean'], auto['se'])})", "",
+                  "| rule | λ chosen (rounds) | median |", "|---|---|---:|"]
+        for name, r in replay.items():
+            if name.startswith("_"):
+                continue
+            counts = ", ".join(f"{k}: {v}" for k, v in sorted(r["counts"].items(), key=lambda kv: float(kv[0])))
+            lines.append(f"| {name} | {counts} | {r['median']:g} |")
+        if fixed:
+            lines += ["", "| fixed λ | " + " | ".join(f"{v:g}" for v, _ in fixed) + " |",
+                      "|---|" + "---:|" * len(fixed),
+                      "| return (seeds) | " + " | ".join(f"{_fmt(g['mean'], g['se'])} ({len(g['seeds'])})"
+                                                    for _, g in fixed) + " |"]
+        lines.append("")
+    return "\n".join(lines).strip() or "No adaptive rounds."
+
+
 def _stale_minus_fresh(d: dict) -> str:
     if d.get("stale_minus_fresh_logp") is None:
         return "–"
