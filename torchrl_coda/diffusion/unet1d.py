@@ -83,7 +83,8 @@ class UNet1DConfig:
 #: how :func:`temporal_conv` runs on the CPU when a gradient is needed (fitting): ``"im2col"``, the
 #: stacked time shifts times the weight (:class:`_ShiftedLinear`: its backward is two matrix products,
 #: about 10 % faster per fit step than conv2d's on the width-96 network, ``benchmarks/fit_step.py``),
-#: or ``"conv2d"`` (the sampling path's kernel). Without a gradient, and on other devices, conv2d.
+#: or ``"conv2d"`` (the sampling path's kernel). Without a gradient, under autocast
+#: (``DiffusionConfig.autocast``) and on other devices, conv2d.
 CPU_TRAINING_CONV = "im2col"
 
 
@@ -105,7 +106,7 @@ def temporal_conv(
     if kernel_size == 1 or x.shape[1] == 1:
         w = weight.narrow(1, (kernel_size // 2) * w_in, w_in)
         return F.linear(x[:, ::stride], w, bias)
-    if (CPU_TRAINING_CONV == "im2col" and x.device.type == "cpu"
+    if (CPU_TRAINING_CONV == "im2col" and x.device.type == "cpu" and not torch.is_autocast_enabled("cpu")
             and (_needs_grad(x) or _needs_grad(weight) or (bias is not None and _needs_grad(bias)))):
         return _ShiftedLinear.apply(x, weight, bias, kernel_size, stride)
     w = weight.view(weight.shape[0], 1, kernel_size, w_in).permute(0, 3, 1, 2)
