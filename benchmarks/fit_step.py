@@ -31,7 +31,8 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from sampler import benchmark_model, matmul_rate, timed  # noqa: E402  (the sampler benchmark's helpers)
+from realism_ablation import _cpu_name  # noqa: E402  (the other benchmarks' helpers)
+from sampler import benchmark_model, matmul_rate, timed  # noqa: E402
 
 import torchrl_coda.diffusion.unet1d as unet1d  # noqa: E402
 from torchrl_coda.diffusion.fitting import apply_gradients  # noqa: E402
@@ -125,16 +126,6 @@ def main(argv=None) -> dict:
     print(f"conv2d / im2col (CPU clock, median over rounds): {out['conv2d_over_im2col_cpu']['median']:.2f}; "
           f"{out['step_gflop']:.1f} GFLOP per step; gradients differ by {grad_diff:.1e} (relative)")
     return out
-
-
-def _cpu_name() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return os.uname().machine
 
 
 if __name__ == "__main__":
