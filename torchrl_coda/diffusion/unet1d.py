@@ -30,8 +30,8 @@ When the weights need gradients (fitting), the forward takes the variants that a
 differentiate: LayerNorm's own kernel (it ignores the channel mean, so no centring), SiLU and
 adds out of place (in-place ops on the convolutions' views would copy in the backward), one
 ``cat`` for the up-sampling, and on the CPU the convolutions as one matrix product of the stacked
-time shifts (:data:`CPU_TRAINING_CONV`: conv2d's backward reorders its channels-last operands). Parameter names and shapes are unchanged, so every checkpoint keeps
-loading; outputs equal the plain formulation's to float rounding (about 1e-7 relative).
+time shifts (:data:`CPU_TRAINING_CONV`: conv2d's backward reorders its channels-last operands).
+Parameter names and shapes are unchanged, so every checkpoint keeps loading; outputs equal the plain formulation's to float rounding (about 1e-7 relative).
 """
 
 from __future__ import annotations
@@ -82,7 +82,7 @@ class UNet1DConfig:
 
 #: how :func:`temporal_conv` runs on the CPU when a gradient is needed (fitting): ``"im2col"``, the
 #: stacked time shifts times the weight (:class:`_ShiftedLinear`: its backward is two matrix products,
-#: about 10 % faster per fit step than conv2d's on the width-96 network, ``benchmarks/fit_step.py``),
+#: a fit step of the width-96 network 1.14 x faster than with conv2d's, ``benchmarks/fit_step.py``),
 #: or ``"conv2d"`` (the sampling path's kernel). Without a gradient, under autocast
 #: (``DiffusionConfig.autocast``) and on other devices, conv2d.
 CPU_TRAINING_CONV = "im2col"
