@@ -204,4 +204,3 @@ def as_written_now(d: dict) -> dict:
         return DiffusionConfig.from_dict(d).to_dict()
     except (TypeError, ValueError):
         return d
-

@@ -30,7 +30,7 @@ When the weights need gradients (fitting), the forward takes the variants that a
 differentiate: LayerNorm's own kernel (it ignores the channel mean, so no centring), SiLU and
 adds out of place (in-place ops on the convolutions' views would copy in the backward), one
 ``cat`` for the up-sampling, and on the CPU the convolutions as one matrix product of the stacked
-time shifts (:data:`CPU_TRAINING_CONV`: conv2d's backward reorders its channels-last operands).
+time shifts (:data:`CPU_TRAINING_CONV`: in a profile conv2d's backward took twice its FLOP share).
 Parameter names and shapes are unchanged, so every checkpoint keeps loading; outputs equal the plain formulation's to float rounding (about 1e-7 relative).
 """
 
@@ -126,8 +126,9 @@ class _ShiftedLinear(torch.autograd.Function):
     """:func:`temporal_conv` as ``cols @ W^T + b``, ``cols [B, L_out, k W_in]`` the stacked time shifts.
 
     The backward is two matrix products (``dW = g^T cols``, ``dcols = g W``) and ``k`` shifted
-    adds of ``dcols`` into ``dx``: on the CPU cheaper than conv2d's backward, which reorders its
-    channels-last operands. Saves ``cols`` (``k`` times the input) instead of the input.
+    adds of ``dcols`` into ``dx``: on the CPU cheaper than conv2d's backward on these
+    channels-last views (``benchmarks/fit_step.py``). Saves ``cols`` (``k`` times the input) instead of
+    the input.
     """
 
     @staticmethod
