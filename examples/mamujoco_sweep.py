@@ -53,7 +53,7 @@ def parse(argv=None):
                    help=f"maddpg_bc, or bc (the BC term alone; method none only) (default: {show_default(learners)})")
     p.add_argument("--seeds", nargs="+", type=int, default=seeds, help=f"run seeds (default: {show_default(seeds)})")
     p.add_argument("--guidance-scales", nargs="+", default=None, metavar="LAMBDA",
-                   help="one CODA arm per λ ('auto' or a number), each in its own run folder "
+                   help="one CODA arm per λ ('auto', 'auto-knee' or a number), each in its own run folder "
                         "(default: the run config's guidance_scale, 0.6)")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
                    help="runs side by side, one thread each; with --launcher ray the CPUs of the local Ray "

@@ -154,6 +154,41 @@ def test_choose_scale_rule():
         AdaptiveScale(realism="state")
 
 
+def test_knee_rule_takes_the_smallest_lambda_with_its_share_of_the_gain():
+    """A saturating likelihood (0 is the deterministic surrogate's maximum): "max" goes to the saturated
+    lambda, "knee" to the smallest admissible one reaching the fraction of the best admissible gain."""
+    grid = [0.0, 0.3, 0.6, 1.0, 3.0, 10.0]
+    ll = [-8.0, -5.0, -3.5, -2.0, -0.01, -0.02]
+    assert choose_scale(grid, ll)[0] == 4
+    assert choose_scale(grid, ll, rule="knee")[0] == 2  # -3.5 >= -8 + 0.5 x 7.99
+    assert choose_scale(grid, ll, rule="knee", knee_fraction=0.8)[0] == 4  # -2.0 < -1.6
+    assert choose_scale(grid, ll, rule="knee", knee_fraction=0.75)[0] == 3
+    # realism refuses 0.6 and 3: the knee of what remains (best admissible 10, reach -4.01) is 1
+    realism = [0.2, 0.2, 0.4, 0.2, 0.4, 0.2]
+    assert choose_scale(grid, ll, realism, 0.25, rule="knee") == (3, [True, True, False, True, False, True])
+    assert choose_scale(grid, [-5.0, -6.0, -7.0, -8.0, -9.0, -9.0], rule="knee")[0] == 0  # no gain: unguided
+    assert choose_scale(grid, [-math.inf, -5.0, -4.0, -1.0, -0.5, -1.0], rule="knee")[0] == 1  # unscorable lambda 0
+    with pytest.raises(ValueError, match="rule"):
+        choose_scale(grid, ll, rule="median")
+    with pytest.raises(ValueError, match="rule must be one of"):
+        AdaptiveScale(rule="median")
+    with pytest.raises(ValueError, match="knee_fraction"):
+        AdaptiveScale(rule="knee", knee_fraction=0.0)
+
+
+def test_knee_rule_in_the_probe_picks_a_smaller_lambda_than_max(saturated_model):
+    """The same probe (same seed, same noise) under both rules: the knee's lambda is never larger, and
+    it is the one :func:`choose_scale` gives on the recorded likelihoods."""
+    model, _ = saturated_model
+    policy = deterministic([[0.0], [0.0]])
+    kw = dict(collapse_fraction=None, probe_trajectories=32, realism=None)
+    most = source(model, policy, seed=1, **kw).probe_scales()
+    knee = source(model, policy, seed=1, rule="knee", **kw).probe_scales()
+    assert knee["log_likelihood"] == most["log_likelihood"] and knee["rule"] == "knee" and most["rule"] == "max"
+    assert knee["guidance_scale"] <= most["guidance_scale"]
+    assert knee["guidance_scale"] == knee["grid"][choose_scale(knee["grid"], knee["log_likelihood"], rule="knee")[0]]
+
+
 def test_auto_through_codatransform_on_a_torchrl_replay_buffer(saturated_model):
     model, data = saturated_model
     rb = TensorDictReplayBuffer(storage=LazyTensorStorage(4000), batch_size=64)

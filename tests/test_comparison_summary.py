@@ -238,7 +238,7 @@ def test_lambda_rules_replayed_on_the_recorded_probes():
     """Other λ rules judged on the adaptive rounds' own probes: the rule in force reproduces the
     rounds' choices; a tighter realism tolerance and the knee rule pick smaller λ where the likelihood
     saturates; a probe that stopped at a collapse (shorter lists) is read as far as it went."""
-    from torchrl_coda.train.mamujoco.lambda_rules import IN_FORCE, replay_rule, rule_replay
+    from torchrl_coda.train.mamujoco.lambda_rules import IN_FORCE, KNEE, replay_rule, rule_replay
 
     grid = [0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0]
     saturating = {"guidance_scale": 3.0, "grid": grid, "log_likelihood": [-7.5, -6.9, -5.6, -2.1, -0.01, -0.03, -0.25],
@@ -257,6 +257,11 @@ def test_lambda_rules_replayed_on_the_recorded_probes():
         replay_rule(saturating, "knee", 0.25, 0.25, 0.0)
     out = rule_replay([saturating, {"guidance_scale": None}, {**saturating, "guidance_scale": 3.0}])
     assert out[IN_FORCE]["chosen"] == [3.0, 3.0] and out["_recorded"]["matches_recorded"] is True
+    # a round of the knee arm records its rule, and is checked against that rule's replay
+    knee_round = {**saturating, "guidance_scale": 1.0, "rule": "knee"}
+    assert rule_replay([saturating, knee_round])["_recorded"]["matches_recorded"] is True
+    assert rule_replay([{**knee_round, "guidance_scale": 3.0}])["_recorded"]["matches_recorded"] is False
+    assert rule_replay([knee_round])[KNEE]["chosen"] == [1.0]
     assert out["max, tolerance 0.1"]["counts"] == {"1": 2} and out["max, tolerance 0.1"]["median"] == 1.0
     assert rule_replay([{"guidance_scale": 0.6}]) is None  # fixed-λ rounds are not probed
 
@@ -269,12 +274,19 @@ def test_lambda_rules_table_sets_the_replay_beside_the_fixed_arms(tmp_path):
     for seed in range(2):
         _run(tmp_path, "maddpg_bc-coda-auto", seed, 50.0, "auto",
              [{**_refresh(3.0, 0.2, -1.0), **probe}, {**_refresh(3.0, 0.2, -1.0), **probe}])
+        _run(tmp_path, "maddpg_bc-coda-auto-knee", seed, 75.0, "auto-knee",
+             [{**_refresh(1.0, 0.2, -2.0), **probe, "rule": "knee"}])
         for scale, final in (("0.3", 80.0), ("1", 70.0 + seed)):
             _run(tmp_path, f"maddpg_bc-coda-{scale}", seed, final, scale, [_refresh(float(scale), 0.2, -2.0)])
     summary = summarise(collect_runs(tmp_path), q_reference=False)
     table = lambda_rules_table(summary)
-    assert "**2halfcheetah/Replay** (4 adaptive rounds over 2 seed(s); auto's return 50.0 ± 0.0)" in table
-    assert "| max, tolerance 0.25 (in force) | 3: 4 | 3 |" in table
+    assert "**2halfcheetah/Replay**, + CODA (λ auto) (4 adaptive rounds over 2 seed(s); return 50.0 ± 0.0)" in table
+    assert "| max, tolerance 0.25 (auto) | 3: 4 | 3 |" in table
+    # the knee arm gets its own table; its rounds replay to its own choice (-2.0 >= -7 + 0.5 x 6.99)
+    assert "**2halfcheetah/Replay**, + CODA (λ auto, knee) (2 adaptive rounds over 2 seed(s); return 75.0 ± 0.0)" in table
+    assert "| knee 0.5, tolerance 0.25 (auto-knee) | 1: 2 | 1 |" in table
+    assert summary["2halfcheetah/Replay"]["methods"]["maddpg_bc-coda-auto-knee"]["diagnostics"][
+        "lambda_rule_replay"]["_recorded"]["matches_recorded"] is True
     assert "| max, tolerance 0.1 | 1: 4 | 1 |" in table  # 0.24 > 1.1 x 0.2: 3 refused
     assert "| fixed λ | 0.3 | 1 |" in table and "| return (seeds) | 80.0 ± 0.0 (2) | 70.5 ± 0.5 (2) |" in table
     assert lambda_rules_table({}) == "No adaptive rounds."

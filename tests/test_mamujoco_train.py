@@ -63,6 +63,22 @@ def test_each_method_smoke_run(tiny_vault, tmp_path, method, learner):
     assert train_mamujoco(cfg, progress=False)["seconds"] == s["seconds"]
 
 
+def test_knee_arm_probes_its_grid_and_chooses_by_the_knee(tiny_vault, tmp_path):
+    """``guidance_scale="auto-knee"``: its own run folder, every round probed on the knee grid and
+    recorded with its rule, and each recorded choice is what the knee rule gives on that probe."""
+    from torchrl_coda.replay.adaptive_scale import choose_scale
+    from torchrl_coda.train.mamujoco.diffusion import ADAPTIVE_KNEE_GRID
+
+    cfg = tiny(tiny_vault, tmp_path, method="coda", guidance_scale="auto-knee")
+    s = train_mamujoco(cfg, progress=False)
+    assert run_dir(cfg).parent.name == "maddpg_bc-coda-auto-knee" and s["arm"] == "maddpg_bc-coda-auto-knee"
+    assert len(s["refreshes"]) == 2
+    for r in s["refreshes"]:
+        assert r["rule"] == "knee" and tuple(r["grid"]) == ADAPTIVE_KNEE_GRID[:len(r["grid"])]
+        index, _ = choose_scale(r["grid"], r["log_likelihood"], r["realism"], 0.25, 0.25, "knee", 0.5)
+        assert r["guidance_scale"] == r["grid"][index]
+
+
 @pytest.mark.parametrize("method", ["none", "coda"])
 def test_resumed_run_equals_uninterrupted(tiny_vault, tmp_path, method):
     full = tiny(tiny_vault, tmp_path / "a", method=method, updates=8, eval_episodes=0)
@@ -151,6 +167,9 @@ def test_guidance_arms_never_share_a_folder(tmp_path):
     assert len({run_dir(c) for c in configs}) == 8
     assert {c.guidance_scale for c in configs if c.method == "coda"} == {"auto", "0.6"}
     assert MaMuJoCoTrainConfig(method="coda", guidance_scale="0.60").name == "maddpg_bc-coda-0.6"
+    assert MaMuJoCoTrainConfig(method="coda", guidance_scale="auto-knee").name == "maddpg_bc-coda-auto-knee"
+    with pytest.raises(ValueError, match="'auto', 'auto-knee'"):
+        MaMuJoCoTrainConfig(method="coda", guidance_scale="auto-max")
     assert MaMuJoCoTrainConfig(method="diffusion", guidance_scale="3").name == "maddpg_bc-diffusion"  # λ = 0 anyway
     with pytest.raises(ValueError, match="share a run folder"):
         grid_configs(["Replay"], ["coda"], [0], guidance_scales=["0.6", "0.60"])

@@ -9,7 +9,16 @@ grid (same noise for every lambda), scores it, and generates the round's traject
 
     lambda* = argmax_{lambda admissible} mean_probe sum_t sum_i log pi_i(a_t^i | o_t^i)
 
-(the log-density of the guidance itself). A lambda is admissible when the probe stays as realistic
+(the log-density of the guidance itself; ``rule="max"``, the default). With a deterministic actor
+the guidance's surrogate ``N(a; mu(o), sigma^2)`` has its maximum, 0, where every action sits on
+``mu(o)``, which a large lambda reaches: the likelihood saturates and ``"max"`` then takes a lambda that
+puts the pool on the policy's mean. ``rule="knee"`` takes the *smallest* admissible lambda that reaches
+``knee_fraction`` of the best admissible gain,
+
+    lambda* = min { lambda admissible : L(lambda) - L(0) >= knee_fraction (L_best - L(0)) },
+
+so that at the default 0.5 the pool's mean squared distance to the policy's actions is about halved
+relative to the unguided samples, not driven to 0. A lambda is admissible when the probe stays as realistic
 as the unguided one: its realism mismatch (the check's batch score) is at most
 ``(1 + realism_tolerance)`` times lambda = 0's. The default realism check,
 :class:`ObservationStateConsistency`, uses the fact that in MaMuJoCo each agent's observation is
@@ -41,6 +50,8 @@ from torchrl_coda.data.trajectories import TrajectoryLayout
 from torchrl_coda.diffusion.model import TrajectoryDiffusion
 
 Realism = Callable[[torch.Tensor], torch.Tensor]  # channels [B, C, H] (original units) -> [B]
+#: the per-round choice rules of :func:`choose_scale`
+SCALE_RULES = ("max", "knee")
 
 
 class ObservationStateConsistency:
@@ -150,6 +161,11 @@ class AdaptiveScale:
             ratio to the unguided probe (the same noise: a ratio estimator whose sampling error
             largely cancels) times this number, so the unguided reading is the same every round
             and ``realism_max`` is judged on a steady scale; the relative bound is unchanged.
+        rule: ``"max"`` (the admissible lambda of highest likelihood) or ``"knee"`` (the smallest
+            admissible lambda reaching ``knee_fraction`` of the best admissible likelihood gain), see
+            the module docstring and :func:`choose_scale`.
+        knee_fraction: ``"knee"``'s share of the best gain, in ``(0, 1]`` (1: the smallest lambda
+            as likely as the best one).
     """
 
     grid: tuple[float, ...] = (0.0, 0.1, 0.3, 1.0, 3.0, 10.0, 30.0)
@@ -159,6 +175,8 @@ class AdaptiveScale:
     realism: str | Realism | None = "auto"
     realism_max: float | None = None
     realism_unguided: float | None = None
+    rule: str = "max"
+    knee_fraction: float = 0.5
 
     def __post_init__(self):
         grid = tuple(float(v) for v in self.grid)
@@ -177,6 +195,10 @@ class AdaptiveScale:
             raise ValueError(f"AdaptiveScale.realism_max must be > 0 or None, got {self.realism_max}")
         if self.realism_unguided is not None and not (math.isfinite(self.realism_unguided) and self.realism_unguided > 0):
             raise ValueError(f"AdaptiveScale.realism_unguided must be finite and > 0 or None, got {self.realism_unguided}")
+        if self.rule not in SCALE_RULES:
+            raise ValueError(f"AdaptiveScale.rule must be one of {SCALE_RULES}, got {self.rule!r}")
+        if not 0 < self.knee_fraction <= 1:
+            raise ValueError(f"AdaptiveScale.knee_fraction must be in (0, 1], got {self.knee_fraction}")
         if isinstance(self.realism, str) and self.realism != "auto":
             raise ValueError(f"AdaptiveScale.realism must be 'auto', None or a callable, got {self.realism!r}")
 
@@ -190,8 +212,10 @@ def calibrated(mismatch: list[float], unguided: float | None) -> list[float]:
 
 
 def choose_scale(grid, log_likelihood, realism=None, tolerance: float = 0.25,
-                 realism_max: float | None = None) -> tuple[int, list[bool]]:
-    """The grid index of the largest-likelihood admissible lambda.
+                 realism_max: float | None = None, rule: str = "max",
+                 knee_fraction: float = 0.5) -> tuple[int, list[bool]]:
+    """The grid index of the admissible lambda that ``rule`` picks: the largest-likelihood one
+    (``"max"``) or the smallest one reaching ``knee_fraction`` of its gain over lambda = 0 (``"knee"``).
 
     Args:
         grid: the probed lambdas, ``grid[0] == 0``.
@@ -200,6 +224,8 @@ def choose_scale(grid, log_likelihood, realism=None, tolerance: float = 0.25,
         tolerance: admissible iff ``realism[i] <= (1 + tolerance) realism[0] + 1e-3``.
         realism_max: and ``realism[i] <= realism_max`` (``None``: no absolute bound; lambda = 0
             stays admissible either way: it is the unguided fallback).
+        rule: ``"max"`` or ``"knee"`` (:class:`AdaptiveScale`).
+        knee_fraction: ``"knee"``'s share of the best admissible gain, in ``(0, 1]``.
 
     Returns:
         ``(index, admissible)``; ties go to the smaller lambda, non-finite likelihoods never win.
@@ -213,10 +239,18 @@ def choose_scale(grid, log_likelihood, realism=None, tolerance: float = 0.25,
             bound = min(bound, realism_max)
         admissible = [i == 0 or (math.isfinite(r) and r <= bound) for i, r in enumerate(realism)]
     ll = [v if math.isfinite(v) else -math.inf for v in log_likelihood]
+    if rule not in SCALE_RULES:
+        raise ValueError(f"unknown lambda rule {rule!r}: one of {SCALE_RULES}")
     best = 0
     for i in range(1, n):
         if admissible[i] and ll[i] > ll[best]:
             best = i
+    if rule == "knee" and best > 0:
+        if not 0 < knee_fraction <= 1:
+            raise ValueError(f"knee_fraction must be in (0, 1], got {knee_fraction}")
+        # L(0) + f (L_best - L(0)); an unscorable unguided probe: the smallest scorable lambda
+        reach = ll[0] + knee_fraction * (ll[best] - ll[0]) if math.isfinite(ll[0]) else -math.inf
+        best = next(i for i in range(1, n) if admissible[i] and math.isfinite(ll[i]) and ll[i] >= reach)
     return best, admissible
 
 

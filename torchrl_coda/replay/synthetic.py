@@ -140,7 +140,7 @@ class SyntheticSource:
             without policy guidance), ``"adaptive"``, ``"seconds"`` (generation, without the
             probe); for adaptive rounds also ``"grid"`` (the lambdas probed), ``"log_likelihood"``
             (mean probe ``sum_t sum_i log pi``, the guidance's log-density), ``"realism"`` (mean
-            probe mismatch, or ``None``), ``"admissible"``, ``"realism_check"``
+            probe mismatch, or ``None``), ``"admissible"``, ``"rule"`` (``AdaptiveScale.rule``), ``"realism_check"``
             (``"observation_state"``, ``"custom"`` or ``"none"``), ``"stopped_at_collapse"``,
             ``"probe_trajectories"`` and ``"probe_seconds"``. ``None`` before the first round.
     """
@@ -300,7 +300,7 @@ class SyntheticSource:
         raw = mismatch
         mismatch = calibrated(raw, a.realism_unguided)  # the fit's precise unguided reading, where given
         index, admissible = choose_scale(grid, lls, mismatch if realism is not None else None,
-                                         a.realism_tolerance, a.realism_max)
+                                         a.realism_tolerance, a.realism_max, a.rule, a.knee_fraction)
         chosen = broadcast_float(grid[index]) if self.sharded else grid[index]  # rank 0's choice
         return {
             "guidance_scale": chosen,
@@ -309,6 +309,7 @@ class SyntheticSource:
             "realism": mismatch if realism is not None else None,
             "realism_probe": raw if realism is not None and a.realism_unguided is not None else None,
             "admissible": admissible,
+            "rule": a.rule,
             "realism_check": kind,
             "stopped_at_collapse": stopped,
             "probe_trajectories": a.probe_trajectories,

@@ -17,13 +17,16 @@ from torchrl_coda.diffusion.config import LR_SCHEDULES, DiffusionConfig
 from torchrl_coda.diffusion.fitting import DEFAULT_FIT_STEPS
 from torchrl_coda.envs.mamujoco import SCENARIOS
 
-__all__ = ["METHODS", "LEARNERS", "SAMPLING_PRECISIONS", "DIFFUSION_OBSERVATIONS", "MaMuJoCoTrainConfig",
-           "arm_name", "run_dir"]
+__all__ = ["METHODS", "LEARNERS", "SAMPLING_PRECISIONS", "DIFFUSION_OBSERVATIONS", "ADAPTIVE_RULES", "MaMuJoCoTrainConfig",
+           "arm_name", "is_adaptive", "run_dir"]
 
 METHODS = ("none", "diffusion", "coda")
 LEARNERS = ("maddpg_bc", "bc")
 SAMPLING_PRECISIONS = ("float32", "bfloat16")  # DiffusionConfig.autocast None / "bfloat16"
 DIFFUSION_OBSERVATIONS = ("derived", "channels")
+#: ``guidance_scale`` values that choose λ per round -> their ``AdaptiveScale.rule``
+#: (:func:`~torchrl_coda.train.mamujoco.diffusion.adaptive_scale`)
+ADAPTIVE_RULES = {"auto": "max", "auto-knee": "knee"}
 #: the library's defaults, which the ``diffusion_*`` and ``sampler_*`` fields read (one place holds them)
 _DIFFUSION = DiffusionConfig()
 
@@ -94,8 +97,10 @@ class MaMuJoCoTrainConfig:
         ratio: synthetic fraction α of each batch (paper Algorithm 2's mix ratio).
         refresh_every: updates between generation rounds.
         pool_size: windows generated per round (paper: 1000).
-        guidance_scale: λ of policy guidance, a number or ``"auto"`` (the adaptive choice, judged by
-            the simulator's one-step state error: :func:`~torchrl_coda.train.mamujoco.diffusion.adaptive_scale`).
+        guidance_scale: λ of policy guidance, a number, or an adaptive choice per round judged by the
+            simulator's one-step state error (:func:`~torchrl_coda.train.mamujoco.diffusion.adaptive_scale`):
+            ``"auto"`` (the most on-policy admissible λ) or ``"auto-knee"`` (the smallest admissible λ with
+            half of that likelihood gain), see :data:`ADAPTIVE_RULES`.
         sampling_precision: ``"float32"`` or ``"bfloat16"``: the diffusion network's forwards when
             this run generates (``DiffusionConfig.autocast``; for GPUs). The shared model is fitted
             in float32 whichever run fits it.
@@ -173,11 +178,12 @@ class MaMuJoCoTrainConfig:
             raise ValueError(f"ratio must be in [0, 1], got {self.ratio}")
         if self.sampling_precision not in SAMPLING_PRECISIONS:
             raise ValueError(f"sampling_precision must be one of {SAMPLING_PRECISIONS}, got {self.sampling_precision!r}")
-        if self.guidance_scale != "auto":
+        if not is_adaptive(self.guidance_scale):
             try:
                 scale = float(self.guidance_scale)
             except ValueError:
-                raise ValueError(f"guidance_scale must be a number or 'auto', got {self.guidance_scale!r}") from None
+                raise ValueError(f"guidance_scale must be a number or one of {sorted(ADAPTIVE_RULES)}, "
+                                 f"got {self.guidance_scale!r}") from None
             if not (math.isfinite(scale) and scale >= 0):
                 raise ValueError(f"guidance_scale must be finite and >= 0, got {scale}")
 
@@ -193,12 +199,17 @@ class MaMuJoCoTrainConfig:
         return Path(self.out_dir) / self.scenario / "diffusion" / f"{self.dataset}.pt"
 
 
+def is_adaptive(guidance_scale: str | float) -> bool:
+    """Whether a ``guidance_scale`` (or an arm's λ part) chooses λ per round (:data:`ADAPTIVE_RULES`)."""
+    return str(guidance_scale) in ADAPTIVE_RULES
+
+
 def arm_name(learner: str, method: str, guidance_scale: str | float = "0.6") -> str:
-    """``<learner>-<method>``; CODA arms add their λ (``"auto"`` or a number as ``%g``), so two λ never share
-    a run folder or a summary cell. Unconditional diffusion samples at λ = 0 whatever the field says."""
+    """``<learner>-<method>``; CODA arms add their λ (``"auto"``, ``"auto-knee"`` or a number as ``%g``), so two
+    λ never share a run folder or a summary cell. Unconditional diffusion samples at λ = 0 whatever the field says."""
     if method != "coda":
         return f"{learner}-{method}"
-    scale = guidance_scale if str(guidance_scale) == "auto" else f"{float(guidance_scale):g}"
+    scale = str(guidance_scale) if is_adaptive(guidance_scale) else f"{float(guidance_scale):g}"
     return f"{learner}-{method}-{scale}"
 
 

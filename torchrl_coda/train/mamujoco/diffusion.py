@@ -60,6 +60,9 @@ REPORT_WINDOWS = 1000
 ADAPTIVE_REALISM_MAX = 0.25
 #: and on its ratio to the unguided probe's: admissible up to (1 + this) times λ = 0's reading
 ADAPTIVE_REALISM_TOLERANCE = 0.25
+#: the knee rule's λ grid: the default grid with 0.6 (the paper's MaMuJoCo λ) between 0.3 and 1, where the
+#: pilot's probes put half of the likelihood gain (``docs/results.md``, "The pilot")
+ADAPTIVE_KNEE_GRID = (0.0, 0.1, 0.3, 0.6, 1.0, 3.0, 10.0, 30.0)
 
 
 def diffusion_config(cfg) -> DiffusionConfig:
@@ -320,8 +323,13 @@ def _judge(cfg, fit, held_out):
     return reference, _simulator(cfg)
 
 
-def adaptive_scale(model: TrajectoryDiffusion, judge, unguided: float | None = None) -> AdaptiveScale:
-    """``guidance_scale="auto"`` for a MaMuJoCo run: the adaptive lambda, judged by the simulator where there is one.
+def adaptive_scale(model: TrajectoryDiffusion, judge, unguided: float | None = None, rule: str = "max") -> AdaptiveScale:
+    """``guidance_scale="auto"`` / ``"auto-knee"`` for a MaMuJoCo run: the adaptive lambda, judged by the simulator
+    where there is one.
+
+    ``rule="max"`` (``"auto"``) takes the admissible lambda of highest probe likelihood; ``rule="knee"``
+    (``"auto-knee"``) the smallest admissible one with half of that gain over lambda = 0, on
+    :data:`ADAPTIVE_KNEE_GRID` (``AdaptiveScale.rule``).
 
     A lambda is admissible when its probe's one-step state error (:class:`PhysicsRealism`, in the
     reference's state std) is at most 1.25 x the unguided probe's and at most
@@ -335,13 +343,15 @@ def adaptive_scale(model: TrajectoryDiffusion, judge, unguided: float | None = N
         unguided: the model's unguided state error on many windows (the fit record's
             ``realism.synthetic.state_error``, 1000 windows), or ``None``: each probe's reading is
             then its ratio to the unguided probe times this (``AdaptiveScale.realism_unguided``).
+        rule: ``"max"`` or ``"knee"``.
     """
+    rules = {"rule": rule} if rule == "max" else {"rule": rule, "grid": ADAPTIVE_KNEE_GRID}
     if judge is None or judge[1] is None:
-        return AdaptiveScale()
+        return AdaptiveScale(**rules)
     reference, simulator = judge
     realism = PhysicsRealism(simulator, model.layout, reference.state_std, reference.state_constant)
     return AdaptiveScale(realism=realism, realism_tolerance=ADAPTIVE_REALISM_TOLERANCE, realism_max=ADAPTIVE_REALISM_MAX,
-                         realism_unguided=unguided)
+                         realism_unguided=unguided, **rules)
 
 
 def sampling_in(model: TrajectoryDiffusion, cfg) -> TrajectoryDiffusion:

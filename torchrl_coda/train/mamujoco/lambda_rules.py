@@ -10,27 +10,31 @@ would differ); it says which λ the same evidence points to, to set beside the f
 
 Two families:
 
-* ``max`` (the rule in force, :func:`~torchrl_coda.replay.adaptive_scale.choose_scale`): the admissible
-  λ of highest probe likelihood, admissible when the realism reading is at most ``1 + tolerance``
-  times λ = 0's and at most ``realism_max``. Today ``tolerance = 0.25``, ``realism_max = 0.25``.
-* ``knee``: the *smallest* admissible λ whose likelihood gain over λ = 0 reaches ``fraction`` of the
-  best admissible gain: once the likelihood saturates (the pool's actions sit on the policy's mean),
-  a larger λ buys no on-policyness and costs realism.
+* ``max`` (``guidance_scale="auto"``, :func:`~torchrl_coda.replay.adaptive_scale.choose_scale`): the
+  admissible λ of highest probe likelihood, admissible when the realism reading is at most
+  ``1 + tolerance`` times λ = 0's and at most ``realism_max``. Today ``tolerance = 0.25``,
+  ``realism_max = 0.25``.
+* ``knee`` (``"auto-knee"`` at fraction 0.5): the *smallest* admissible λ whose likelihood gain over
+  λ = 0 reaches ``fraction`` of the best admissible gain: once the likelihood saturates (the pool's
+  actions sit on the policy's mean), a larger λ buys no on-policyness and costs realism.
+
+Both are :func:`~torchrl_coda.replay.adaptive_scale.choose_scale`, the function the runs choose with.
 """
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 
 from torchrl_coda.replay.adaptive_scale import choose_scale
 from torchrl_coda.train.mamujoco.diffusion import ADAPTIVE_REALISM_MAX as CAP
 from torchrl_coda.train.mamujoco.diffusion import ADAPTIVE_REALISM_TOLERANCE as TOL
 
-__all__ = ["IN_FORCE", "RULES", "replay_rule", "rule_replay"]
+__all__ = ["IN_FORCE", "KNEE", "RULES", "replay_rule", "rule_replay"]
 
-#: the rule MaMuJoCo runs use (:func:`~torchrl_coda.train.mamujoco.diffusion.adaptive_scale`)
-IN_FORCE = f"max, tolerance {TOL:g} (in force)"
+#: the rule of ``guidance_scale="auto"`` (:func:`~torchrl_coda.train.mamujoco.diffusion.adaptive_scale`)
+IN_FORCE = f"max, tolerance {TOL:g} (auto)"
+#: the rule of ``guidance_scale="auto-knee"``
+KNEE = f"knee 0.5, tolerance {TOL:g} (auto-knee)"
 #: the rules replayed by :func:`rule_replay`: name -> (family, tolerance, realism_max, fraction)
 RULES = {
     IN_FORCE: ("max", TOL, CAP, None),
@@ -38,8 +42,10 @@ RULES = {
     "max, tolerance 0.05": ("max", 0.05, CAP, None),
     f"knee 0.9, tolerance {TOL:g}": ("knee", TOL, CAP, 0.9),
     f"knee 0.75, tolerance {TOL:g}": ("knee", TOL, CAP, 0.75),
-    f"knee 0.5, tolerance {TOL:g}": ("knee", TOL, CAP, 0.5),
+    KNEE: ("knee", TOL, CAP, 0.5),
 }
+#: ``AdaptiveScale.rule`` recorded in a round -> the entry of :data:`RULES` it ran under
+_RECORDED_RULE = {"max": IN_FORCE, "knee": KNEE}
 
 
 def replay_rule(refresh: dict, family: str, tolerance: float, realism_max: float | None,
@@ -60,15 +66,9 @@ def replay_rule(refresh: dict, family: str, tolerance: float, realism_max: float
     n = min(len(grid), len(ll), len(realism) if realism else len(ll))  # probing may stop at a collapse
     grid, ll = list(grid[:n]), list(ll[:n])
     realism = list(realism[:n]) if realism else None
-    best, admissible = choose_scale(grid, ll, realism, tolerance, realism_max)
-    if family == "max":
-        return float(grid[best])
-    if fraction is None or not 0 < fraction <= 1:
+    if family == "knee" and (fraction is None or not 0 < fraction <= 1):
         raise ValueError(f"the knee rule needs a fraction in (0, 1], got {fraction}")
-    gain = ll[best] - ll[0]
-    for i in range(n):
-        if admissible[i] and math.isfinite(ll[i]) and ll[i] - ll[0] >= fraction * gain:
-            return float(grid[i])
+    best, _ = choose_scale(grid, ll, realism, tolerance, realism_max, family, fraction or 0.5)
     return float(grid[best])
 
 
@@ -77,7 +77,7 @@ def rule_replay(refreshes: Sequence[dict], rules: dict | None = None) -> dict | 
 
     ``refreshes``: the rounds of one or more runs (``None`` when none has a probe). The in-force
     rule's replay should reproduce the rounds' own choices (``_recorded.matches_recorded``: a check on
-    the replay, ``False`` for rounds run under another rule).
+    the replay: each round replayed under the rule it recorded, ``"max"`` when it records none).
     """
     rounds = [r for r in refreshes if r.get("grid") and r.get("log_likelihood")]
     if not rounds:
@@ -91,6 +91,9 @@ def rule_replay(refreshes: Sequence[dict], rules: dict | None = None) -> dict | 
         out[name] = {"chosen": chosen, "counts": counts,
                      "median": sorted(chosen)[len(chosen) // 2]}
     recorded = [float(r["guidance_scale"]) for r in rounds]
-    out["_recorded"] = {"chosen": recorded,
-                        "matches_recorded": out[IN_FORCE]["chosen"] == recorded if IN_FORCE in out else None}
+    own = []
+    for r in rounds:
+        name = _RECORDED_RULE.get(r.get("rule") or "max")
+        own.append(replay_rule(r, *RULES[name]) if name else None)
+    out["_recorded"] = {"chosen": recorded, "matches_recorded": own == recorded}
     return out

@@ -57,6 +57,7 @@ from torchrl_coda.objectives.maddpg_bc import BCLoss, MADDPGBCConfig, MADDPGBCLo
 from torchrl_coda.replay.transforms import CODATransform
 from torchrl_coda.realism import realism_report
 from torchrl_coda.train.mamujoco.config import (
+    ADAPTIVE_RULES,
     DIFFUSION_OBSERVATIONS,
     LEARNERS,
     METHODS,
@@ -131,8 +132,9 @@ class _Run:
             model, self.diffusion_info = fit_or_load_diffusion(cfg, self.data, progress=False)
             guided = cfg.method == "coda"
             self.judge = realism_judge(cfg, self.data)  # judges the pools and, with "auto", each probed λ
-            scale = (adaptive_scale(model, self.judge, unguided_state_error(self.diffusion_info))
-                     if cfg.guidance_scale == "auto" else float(cfg.guidance_scale))
+            scale = (adaptive_scale(model, self.judge, unguided_state_error(self.diffusion_info),
+                                    rule=ADAPTIVE_RULES[cfg.guidance_scale])
+                     if cfg.guidance_scale in ADAPTIVE_RULES else float(cfg.guidance_scale))
             self.transform = CODATransform(
                 model, self.actor if guided else None, ratio=cfg.ratio,
                 refresh_every=cfg.refresh_every, num_trajectories=cfg.pool_size,
@@ -214,7 +216,7 @@ class _Run:
         entry = {"step": self.step, "seconds": seconds, "pool_logp": self._pool_log_likelihood(self.transform._windows)}
         last = getattr(self.transform.source, "last_round", None) or {}
         for key in ("guidance_scale", "probe_seconds", "grid", "log_likelihood", "realism", "realism_probe", "admissible",
-                    "stopped_at_collapse"):
+                    "rule", "stopped_at_collapse"):
             if key in last:
                 entry[key] = last[key]
         if old_pool is not None:

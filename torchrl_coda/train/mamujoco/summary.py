@@ -23,7 +23,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from torchrl_coda.checkpoint import read_json_or_none
-from torchrl_coda.train.mamujoco.config import arm_name
+from torchrl_coda.train.mamujoco.config import arm_name, is_adaptive
 from torchrl_coda.train.mamujoco.lambda_rules import rule_replay
 from torchrl_coda.train.mamujoco.paired import paired_difference, seeds_to_finals
 
@@ -34,9 +34,10 @@ __all__ = ["collect_runs", "mean_se", "dataset_mean_return", "discounted_return_
 GAMMA = 0.99  # MADDPGBCConfig.gamma: the discount of the critic the Monte-Carlo reference is compared with
 FAILED_FRACTION = 0.1  # an evaluation episode "fails" below this fraction of the dataset mean return (a stall)
 
-ARM_ORDER = ("maddpg_bc-none", "maddpg_bc-diffusion", "maddpg_bc-coda-auto", "maddpg_bc-coda-0.6", "bc-none")
+ARM_ORDER = ("maddpg_bc-none", "maddpg_bc-diffusion", "maddpg_bc-coda-auto", "maddpg_bc-coda-auto-knee",
+             "maddpg_bc-coda-0.6", "bc-none")
 COLOURS = {"maddpg_bc-none": "tab:green", "maddpg_bc-diffusion": "tab:orange", "maddpg_bc-coda-auto": "tab:blue",
-           "maddpg_bc-coda-0.6": "tab:purple", "bc-none": "tab:gray"}
+           "maddpg_bc-coda-auto-knee": "tab:cyan", "maddpg_bc-coda-0.6": "tab:purple", "bc-none": "tab:gray"}
 METHOD_LABELS = {
     ("maddpg_bc", "none"): "MADDPG+BC",
     ("maddpg_bc", "diffusion"): "+ unconditional diffusion",
@@ -63,7 +64,7 @@ def arm_label(arm: str) -> str:
     learner, method, *scale = arm.split("-", 2)
     label = METHOD_LABELS.get((learner, method), f"{learner}-{method}")
     if scale:
-        label += " (λ auto)" if scale[0] == "auto" else f" (λ = {scale[0]})"
+        label += f" (λ {scale[0].replace('-', ', ')})" if is_adaptive(scale[0]) else f" (λ = {scale[0]})"
     return label
 
 

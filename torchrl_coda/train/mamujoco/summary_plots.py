@@ -8,6 +8,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from torchrl_coda.train.mamujoco.config import is_adaptive
 from torchrl_coda.train.mamujoco.summary import COLOURS, arm_label, arms_present, datasets_of
 
 __all__ = ["plot_bars", "plot_curves", "plot_critic", "lambda_response", "plot_lambda_response"]
@@ -103,7 +104,7 @@ def lambda_response(entry: dict) -> list[dict]:
         learner, method, *scale = m.split("-", 2)
         if method == "diffusion":
             lam = 0.0
-        elif method == "coda" and scale and scale[0] != "auto":
+        elif method == "coda" and scale and not is_adaptive(scale[0]):
             lam = float(scale[0])
         else:
             continue

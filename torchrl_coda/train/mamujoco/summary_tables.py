@@ -11,6 +11,7 @@ import math
 from collections.abc import Sequence
 from pathlib import Path
 
+from torchrl_coda.train.mamujoco.config import is_adaptive
 from torchrl_coda.train.mamujoco.paper import PAPER_ARMS, PAPER_TABLE, direction, paper_difference
 from torchrl_coda.train.mamujoco.summary import ARM_ORDER, PAIRS, arm_label, arms_present, datasets_of, pair_of
 from torchrl_coda.train.mamujoco.targets import percent as _pct
@@ -60,7 +61,7 @@ def _scales(g: dict) -> str:
         return "–"
     asked = g["diagnostics"].get("guidance_scales") or []
     values = sorted(float(v) for v in chosen)
-    if asked != ["auto"] and len(set(values)) == 1:
+    if not any(is_adaptive(v) for v in asked) and len(set(values)) == 1:
         return f"{values[0]:g}"
     text = f"{values[0]:g}–{values[-1]:g} (median {values[len(values) // 2]:g})"
     binding = g["diagnostics"].get("lambda_binding")
@@ -98,33 +99,33 @@ def realism_table(summary: dict, order: Sequence[str] = ARM_ORDER) -> str:
 
 
 def lambda_rules_table(summary: dict) -> str:
-    """Per dataset with adaptive rounds: how often each λ was chosen by each rule of
-    :data:`~torchrl_coda.train.mamujoco.lambda_rules.RULES`, replayed on the rounds' recorded probes,
+    """Per dataset and adaptive arm (``auto``, ``auto-knee``): how often each λ was chosen by each rule of
+    :data:`~torchrl_coda.train.mamujoco.lambda_rules.RULES`, replayed on the arm's recorded probes,
     beside the returns of the fixed-λ arms (the evidence a rule is set against)."""
     lines = []
     for ds in datasets_of(summary):
         e = summary[ds]
-        auto = e["methods"].get("maddpg_bc-coda-auto")
-        replay = auto and auto["diagnostics"].get("lambda_rule_replay")
-        if not replay:
-            continue
         fixed = sorted((float(m.rsplit("-", 1)[1]), g) for m, g in e["methods"].items()
-                       if m.startswith("maddpg_bc-coda-") and m != "maddpg_bc-coda-auto")
-        rounds = len(replay["_recorded"]["chosen"])
-        lines += [f"**{ds}** ({rounds} adaptive rounds over {len(auto['seeds'])} seed(s); "
-                  f"auto's return {_fmt(auto['mean'], auto['se'])})", "",
-                  "| rule | λ chosen (rounds) | median |", "|---|---|---:|"]
-        for name, r in replay.items():
-            if name.startswith("_"):
+                       if m.startswith("maddpg_bc-coda-") and not is_adaptive(m.split("-", 2)[2]))
+        for arm, g in e["methods"].items():
+            replay = arm.startswith("maddpg_bc-coda-") and g["diagnostics"].get("lambda_rule_replay")
+            if not replay:
                 continue
-            counts = ", ".join(f"{k}: {v}" for k, v in sorted(r["counts"].items(), key=lambda kv: float(kv[0])))
-            lines.append(f"| {name} | {counts} | {r['median']:g} |")
-        if fixed:
-            lines += ["", "| fixed λ | " + " | ".join(f"{v:g}" for v, _ in fixed) + " |",
-                      "|---|" + "---:|" * len(fixed),
-                      "| return (seeds) | " + " | ".join(f"{_fmt(g['mean'], g['se'])} ({len(g['seeds'])})"
-                                                    for _, g in fixed) + " |"]
-        lines.append("")
+            rounds = len(replay["_recorded"]["chosen"])
+            lines += [f"**{ds}**, {arm_label(arm)} ({rounds} adaptive rounds over {len(g['seeds'])} seed(s); "
+                      f"return {_fmt(g['mean'], g['se'])})", "",
+                      "| rule | λ chosen (rounds) | median |", "|---|---|---:|"]
+            for name, r in replay.items():
+                if name.startswith("_"):
+                    continue
+                counts = ", ".join(f"{k}: {v}" for k, v in sorted(r["counts"].items(), key=lambda kv: float(kv[0])))
+                lines.append(f"| {name} | {counts} | {r['median']:g} |")
+            if fixed:
+                lines += ["", "| fixed λ | " + " | ".join(f"{v:g}" for v, _ in fixed) + " |",
+                          "|---|" + "---:|" * len(fixed),
+                          "| return (seeds) | " + " | ".join(f"{_fmt(f['mean'], f['se'])} ({len(f['seeds'])})"
+                                                        for _, f in fixed) + " |"]
+            lines.append("")
     return "\n".join(lines).strip() or "No adaptive rounds."
 
 

@@ -23,6 +23,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+from torchrl_coda.train.mamujoco.config import is_adaptive
 from torchrl_coda.train.mamujoco.paired import t_quantile
 from torchrl_coda.train.mamujoco.paper import direction, paper_difference
 from torchrl_coda.train.mamujoco.summary import PAIRS, arm_label, datasets_of, pair_of
@@ -96,7 +97,7 @@ def _fixed_lambdas(methods: dict) -> dict[float, dict]:
     out = {}
     for arm, g in methods.items():
         learner, method, *scale = arm.split("-", 2)
-        if learner == "maddpg_bc" and method == "coda" and scale and scale[0] != "auto":
+        if learner == "maddpg_bc" and method == "coda" and scale and not is_adaptive(scale[0]):
             out[float(scale[0])] = g
     return out
 
