@@ -131,10 +131,15 @@ def test_why_the_adaptive_lambda_chose_what_it_chose():
     assert binding_reason({"guidance_scale": 3.0, "grid": grid, "log_likelihood": rising,
                            "admissible": [True] * 4}) == "grid_edge"
     assert binding_reason({"guidance_scale": None, "grid": grid, "log_likelihood": ll}) is None  # unguided
+    # the knee rule stopped short of the admissible maximum (3) at 1
+    assert binding_reason({"guidance_scale": 1.0, "grid": grid, "log_likelihood": rising, "rule": "knee",
+                           "admissible": [True] * 4}) == "knee"
+    assert binding_reason({"guidance_scale": 1.0, "grid": grid, "log_likelihood": ll, "rule": "knee",
+                           "admissible": [True] * 4}) == "likelihood"  # 1 is the maximum itself
     shares = lambda_binding([{"guidance_scale": 0.3, "grid": grid, "log_likelihood": ll,
                               "admissible": [True, True, False, False]},
                              {"guidance_scale": 3.0, "grid": grid, "log_likelihood": rising, "admissible": [True] * 4}])
-    assert shares == {"realism": 0.5, "grid_edge": 0.5, "likelihood": 0.0, "rounds": 2}
+    assert shares == {"realism": 0.5, "grid_edge": 0.5, "knee": 0.0, "likelihood": 0.0, "rounds": 2}
 
 
 def test_summary_command_writes_the_page(runs, tmp_path):

@@ -315,6 +315,7 @@ def binding_reason(refresh: dict) -> str | None:
     - ``"realism"``: the λ of highest probe likelihood was not admissible (the realism rule bound);
     - ``"grid_edge"``: the choice is the largest λ probed and probing did not stop at a collapse
       (a larger λ was never tried);
+    - ``"knee"``: a round of the knee rule (``"auto-knee"``) chose a smaller λ than the admissible maximum;
     - ``"likelihood"``: the choice is the likelihood's own maximum over the probed grid.
     """
     grid, ll = refresh.get("grid"), refresh.get("log_likelihood")
@@ -328,6 +329,8 @@ def binding_reason(refresh: dict) -> str | None:
         return "realism"
     if chosen == len(grid) - 1 and not refresh.get("stopped_at_collapse"):
         return "grid_edge"
+    if refresh.get("rule") == "knee" and chosen is not None and chosen < top:
+        return "knee"
     return "likelihood"
 
 
@@ -336,7 +339,7 @@ def lambda_binding(refreshes: Sequence[dict]) -> dict | None:
     reasons = [r for r in (binding_reason(e) for e in refreshes) if r is not None]
     if not reasons:
         return None
-    return {k: reasons.count(k) / len(reasons) for k in ("realism", "grid_edge", "likelihood")} | {"rounds": len(reasons)}
+    return {k: reasons.count(k) / len(reasons) for k in ("realism", "grid_edge", "knee", "likelihood")} | {"rounds": len(reasons)}
 
 
 def _on_policy_value_error(rs) -> dict:

@@ -67,6 +67,8 @@ def _scales(g: dict) -> str:
     binding = g["diagnostics"].get("lambda_binding")
     if binding:  # why the adaptive rounds chose so (summary.binding_reason)
         text += f"; bound by realism {binding['realism']:.0%}, at the grid's edge {binding['grid_edge']:.0%}"
+        if binding.get("knee"):  # summaries written before the knee rule have no such share
+            text += f", below the maximum by the knee {binding['knee']:.0%}"
     return text
 
 
