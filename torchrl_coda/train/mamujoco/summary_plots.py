@@ -115,9 +115,18 @@ def lambda_response(entry: dict) -> list[dict]:
     return sorted(pts, key=lambda p: p["lambda"])
 
 
+def _lambda_ticks(ax, xs) -> None:
+    """Ticks at the λ values themselves, written as numbers (``0.6``, not ``6 × 10⁻¹``)."""
+    from matplotlib.ticker import NullLocator
+
+    ax.set_xticks(xs)
+    ax.set_xticklabels([f"{x:g}" for x in xs])
+    ax.xaxis.set_minor_locator(NullLocator())
+
+
 def plot_lambda_response(summary: dict, path: str | Path, groups=None) -> list[str]:
     """Per group with two or more λ (unconditional = 0): final return against λ (left), and the pools'
-    on-policy log-likelihood with their one-step state error on a second axis (right); the adaptive arm's
+    on-policy log-likelihood with their one-step state error on a second axis (right); each adaptive arm's
     mean as a band. Returns the groups drawn (nothing is written when there are none)."""
     plt = _plt()
     groups = [g for g in (groups or datasets_of(summary)) if len(lambda_response(summary[g])) >= 2]
@@ -130,19 +139,23 @@ def plot_lambda_response(summary: dict, path: str | Path, groups=None) -> list[s
         xs = [p["lambda"] for p in pts]
         ax.errorbar(xs, [p["mean"] for p in pts], yerr=[0.0 if math.isnan(p["se"]) else p["se"] for p in pts],
                     marker="o", capsize=3, color="tab:purple", label="fixed λ (0: unconditional)")
-        auto = e["methods"].get("maddpg_bc-coda-auto")
-        if auto is not None:
-            se = 0.0 if math.isnan(auto["se"]) else auto["se"]
-            ax.axhspan(auto["mean"] - se, auto["mean"] + se, color="tab:blue", alpha=0.2, label="adaptive λ (± s.e.)")
+        for arm, g in e["methods"].items():  # each adaptive arm's mean (auto, auto-knee) as a band
+            parts = arm.split("-", 2)
+            if len(parts) == 3 and parts[1] == "coda" and is_adaptive(parts[2]):
+                se = 0.0 if math.isnan(g["se"]) else g["se"]
+                ax.axhspan(g["mean"] - se, g["mean"] + se, color=COLOURS.get(arm, "tab:blue"), alpha=0.2,
+                           label=f"{arm_label(arm)} (± s.e.)")
         if e.get("dataset_mean_return"):
             ax.axhline(e["dataset_mean_return"], color="k", lw=0.8, ls="--", label="dataset mean")
         ax.set(xscale="symlog", xlabel="guidance scale λ", ylabel="final return", title=group)
+        _lambda_ticks(ax, xs)
         ax.legend(fontsize=7)
         lp = [(p["lambda"], p["pool_logp"]) for p in pts if p["pool_logp"] is not None]
         se_ = [(p["lambda"], p["pool_state_error"]) for p in pts if p["pool_state_error"] is not None]
         if lp:
-            ax2.plot(*zip(*lp), marker="o", color="tab:green", label="pool log-likelihood (fresh)")
+            ax2.plot(*zip(*lp), marker="o", ms=8, ls="--", color="tab:green", label="pool log-likelihood (fresh)")
         ax2.set(xscale="symlog", xlabel="guidance scale λ", ylabel="nats per action entry", title=f"{group}: pools")
+        _lambda_ticks(ax2, xs)
         twin = ax2.twinx()
         if se_:
             twin.plot(*zip(*se_), marker="s", color="tab:red", label="pool state error (std)")
