@@ -183,18 +183,21 @@ def test_targets_are_measured_and_judged(runs):
     # + unconditional − MADDPG+BC: -6 % (CI -8.5 … -3.5 %) straddles the -5 % margin: too wide to say
     ni = rows[("non-inferiority", "2halfcheetah/Replay")]
     assert ni["verdict"] == "not shown" and "-8.5 %" in ni["measured"]
-    assert rows[("adaptive λ", "2halfcheetah/Replay")]["verdict"] == "met"  # 112 against 90
+    assert rows[("adaptive (λ auto)", "2halfcheetah/Replay")]["verdict"] == "met"  # 112 against 90
     assert "| **met** |" in targets_table(targets(summary))
     assert headline(summary).startswith("+ CODA (λ = 0.6) − + unconditional diffusion on 2halfcheetah/Replay: -5.0 %")
 
     # Medium with fixed λ arms, and 4Ant's go/no-go (hand-built groups: what summarise gives)
     medium = _group("Medium", 1000.0, {"maddpg_bc-coda-auto": (1200.0, 5.0, [1195.0, 1205.0]),
                                        "maddpg_bc-coda-0.3": (1210.0, 5.0, [1205.0, 1215.0]),
-                                       "maddpg_bc-coda-1": (1230.0, 5.0, [1225.0, 1235.0])})
+                                       "maddpg_bc-coda-1": (1230.0, 5.0, [1225.0, 1235.0]),
+                                       "maddpg_bc-coda-auto-knee": (1225.0, 5.0, [1220.0, 1230.0])})
     ant = _group("Replay", 806.0, {"maddpg_bc-none": (990.0, 10.0, [980.0, 990.0, 1000.0])})
     rows = targets({"2halfcheetah/Medium": medium, "4ant/Replay": ant})
     near = next(r for r in rows if "best fixed" in r["target"])
     assert near["verdict"] == "not met" and "-3.0 % against λ = 1" in near["measured"]  # 1200 vs 1230 of 1000
+    knee = next(r for r in rows if "best fixed" in r["target"] and "knee" in r["target"])  # each rule's arm judged
+    assert knee["verdict"] == "met" and "-0.5 % against λ = 1" in knee["measured"]
     go = next(r for r in rows if r["target"].startswith("4Ant"))
     assert go["verdict"] == "met" and "990.0 (95 % CI 947.0 … 1033.0)" in go["measured"]  # 990 ± 4.303 × 10
     assert rows[0]["verdict"] == "not shown" and rows[0]["measured"] == "not run"  # no Replay primary pair

@@ -48,7 +48,9 @@ METHOD_LABELS = {
 # comparison's primary one, named in advance: CODA at the paper's λ against unconditional diffusion
 PAIRS = (("maddpg_bc-coda-0.6", "maddpg_bc-diffusion"), ("maddpg_bc-coda-auto", "maddpg_bc-none"), ("maddpg_bc-coda-0.6", "maddpg_bc-none"),
          ("maddpg_bc-diffusion", "maddpg_bc-none"), ("maddpg_bc-coda-auto", "maddpg_bc-coda-0.6"),
-         ("maddpg_bc-coda-auto", "maddpg_bc-diffusion"))
+         ("maddpg_bc-coda-auto", "maddpg_bc-diffusion"), ("maddpg_bc-coda-auto-knee", "maddpg_bc-none"),
+         ("maddpg_bc-coda-auto-knee", "maddpg_bc-coda-0.6"), ("maddpg_bc-coda-auto-knee", "maddpg_bc-diffusion"),
+         ("maddpg_bc-coda-auto-knee", "maddpg_bc-coda-auto"))
 POOL_REALISM_KEYS = ("state_error", "reward_error_rel", "observation_mismatch")
 
 

@@ -37,6 +37,8 @@ NEAR_BEST = 0.02  # of the dataset's mean return
 FOUR_ANT_STANDING_RETURN = 974.0  # 4Ant Replay: the untrained actors standing still (docs/four-ant.md)
 
 NONE, DIFFUSION, AUTO, PAPER_LAMBDA = "maddpg_bc-none", "maddpg_bc-diffusion", "maddpg_bc-coda-auto", "maddpg_bc-coda-0.6"
+#: the adaptive arms judged by the adaptive-λ targets: the rule in force (``"auto"``) and the knee
+ADAPTIVE_ARMS = (AUTO, "maddpg_bc-coda-auto-knee")
 
 
 def percent(x: float | None) -> str:
@@ -107,21 +109,22 @@ def _adaptive(summary: dict) -> list[dict]:
     for group in datasets_of(summary):
         e = summary[group]
         methods, ref = e["methods"], e.get("dataset_mean_return")
-        if AUTO not in methods:
-            continue
-        auto = methods[AUTO]
-        if PAPER_LAMBDA in methods:
-            gap = auto["mean"] - methods[PAPER_LAMBDA]["mean"]
-            rows.append({"target": f"adaptive λ: mean ≥ {arm_label(PAPER_LAMBDA)}'s", "group": group,
-                         "measured": f"{auto['mean']:.1f} vs {methods[PAPER_LAMBDA]['mean']:.1f} ({percent(gap / ref if ref else None)})",
-                         "verdict": "met" if gap >= 0 else "not met", "detail": ""})
-        fixed = _fixed_lambdas(methods)
-        if e.get("dataset") == "Medium" and fixed and ref:
-            best = max(fixed, key=lambda lam: fixed[lam]["mean"])
-            gap = (auto["mean"] - fixed[best]["mean"]) / ref
-            rows.append({"target": f"adaptive λ: within {100 * NEAR_BEST:.0f} % of the best fixed λ", "group": group,
-                         "measured": f"{percent(gap)} against λ = {best:g} (of {', '.join(f'{x:g}' for x in sorted(fixed))})",
-                         "verdict": "met" if gap >= -NEAR_BEST else "not met", "detail": ""})
+        for arm in ADAPTIVE_ARMS:  # each rule's arm that ran (the grid runs the frozen one)
+            if arm not in methods:
+                continue
+            auto, name = methods[arm], arm_label(arm).removeprefix("+ CODA ")
+            if PAPER_LAMBDA in methods:
+                gap = auto["mean"] - methods[PAPER_LAMBDA]["mean"]
+                rows.append({"target": f"adaptive {name}: mean ≥ {arm_label(PAPER_LAMBDA)}'s", "group": group,
+                             "measured": f"{auto['mean']:.1f} vs {methods[PAPER_LAMBDA]['mean']:.1f} ({percent(gap / ref if ref else None)})",
+                             "verdict": "met" if gap >= 0 else "not met", "detail": ""})
+            fixed = _fixed_lambdas(methods)
+            if e.get("dataset") == "Medium" and fixed and ref:
+                best = max(fixed, key=lambda lam: fixed[lam]["mean"])
+                gap = (auto["mean"] - fixed[best]["mean"]) / ref
+                rows.append({"target": f"adaptive {name}: within {100 * NEAR_BEST:.0f} % of the best fixed λ", "group": group,
+                             "measured": f"{percent(gap)} against λ = {best:g} (of {', '.join(f'{x:g}' for x in sorted(fixed))})",
+                             "verdict": "met" if gap >= -NEAR_BEST else "not met", "detail": ""})
     return rows
 
 
