@@ -259,7 +259,7 @@ def test_lambda_rules_replayed_on_the_recorded_probes():
                "realism": [0.2, 0.2, 0.2, 0.2]}
     assert replay_rule(stopped, "max", 0.25, 0.25) == 0.3  # the likelihood's maximum over the probed part
     assert replay_rule({"guidance_scale": None}, "max", 0.25, 0.25) is None  # an unguided pool has no probe
-    with pytest.raises(ValueError, match="family"):
+    with pytest.raises(ValueError, match="unknown lambda rule"):
         replay_rule(saturating, "median", 0.25, 0.25)
     with pytest.raises(ValueError, match="fraction"):
         replay_rule(saturating, "knee", 0.25, 0.25, 0.0)

@@ -241,13 +241,13 @@ def choose_scale(grid, log_likelihood, realism=None, tolerance: float = 0.25,
     ll = [v if math.isfinite(v) else -math.inf for v in log_likelihood]
     if rule not in SCALE_RULES:
         raise ValueError(f"unknown lambda rule {rule!r}: one of {SCALE_RULES}")
+    if rule == "knee" and not (isinstance(knee_fraction, (int, float)) and 0 < knee_fraction <= 1):
+        raise ValueError(f"knee_fraction must be in (0, 1], got {knee_fraction}")
     best = 0
     for i in range(1, n):
         if admissible[i] and ll[i] > ll[best]:
             best = i
     if rule == "knee" and best > 0:
-        if not 0 < knee_fraction <= 1:
-            raise ValueError(f"knee_fraction must be in (0, 1], got {knee_fraction}")
         # L(0) + f (L_best - L(0)); an unscorable unguided probe: the smallest scorable lambda
         reach = ll[0] + knee_fraction * (ll[best] - ll[0]) if math.isfinite(ll[0]) else -math.inf
         best = next(i for i in range(1, n) if admissible[i] and math.isfinite(ll[i]) and ll[i] >= reach)

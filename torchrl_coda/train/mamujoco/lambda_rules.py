@@ -61,14 +61,10 @@ def replay_rule(refresh: dict, family: str, tolerance: float, realism_max: float
     grid, ll, realism = refresh.get("grid"), refresh.get("log_likelihood"), refresh.get("realism")
     if not grid or not ll:
         return None
-    if family not in ("max", "knee"):
-        raise ValueError(f"unknown λ rule family {family!r}: 'max' or 'knee'")
     n = min(len(grid), len(ll), len(realism) if realism else len(ll))  # probing may stop at a collapse
     grid, ll = list(grid[:n]), list(ll[:n])
     realism = list(realism[:n]) if realism else None
-    if family == "knee" and (fraction is None or not 0 < fraction <= 1):
-        raise ValueError(f"the knee rule needs a fraction in (0, 1], got {fraction}")
-    best, _ = choose_scale(grid, ll, realism, tolerance, realism_max, family, fraction or 0.5)
+    best, _ = choose_scale(grid, ll, realism, tolerance, realism_max, family, fraction)  # validates both
     return float(grid[best])
 
 

@@ -140,8 +140,8 @@ def plot_lambda_response(summary: dict, path: str | Path, groups=None) -> list[s
         ax.errorbar(xs, [p["mean"] for p in pts], yerr=[0.0 if math.isnan(p["se"]) else p["se"] for p in pts],
                     marker="o", capsize=3, color="tab:purple", label="fixed λ (0: unconditional)")
         for arm, g in e["methods"].items():  # each adaptive arm's mean (auto, auto-knee) as a band
-            parts = arm.split("-", 2)
-            if len(parts) == 3 and parts[1] == "coda" and is_adaptive(parts[2]):
+            _, method, *scale = arm.split("-", 2)
+            if method == "coda" and scale and is_adaptive(scale[0]):
                 se = 0.0 if math.isnan(g["se"]) else g["se"]
                 ax.axhspan(g["mean"] - se, g["mean"] + se, color=COLOURS.get(arm, "tab:blue"), alpha=0.2,
                            label=f"{arm_label(arm)} (± s.e.)")

@@ -15,7 +15,7 @@ from torchrl_coda.train.mamujoco.config import is_adaptive
 from torchrl_coda.train.mamujoco.paper import PAPER_ARMS, PAPER_TABLE, direction, paper_difference
 from torchrl_coda.train.mamujoco.summary import ARM_ORDER, PAIRS, arm_label, arms_present, datasets_of, pair_of
 from torchrl_coda.train.mamujoco.targets import percent as _pct
-from torchrl_coda.train.mamujoco.targets import targets, targets_table
+from torchrl_coda.train.mamujoco.targets import fixed_lambdas, targets, targets_table
 
 __all__ = ["markdown_table", "realism_table", "paired_table", "critic_table", "paper_table", "results_page",
            "results_section", "marker", "replace_marked"]
@@ -107,8 +107,7 @@ def lambda_rules_table(summary: dict) -> str:
     lines = []
     for ds in datasets_of(summary):
         e = summary[ds]
-        fixed = sorted((float(m.rsplit("-", 1)[1]), g) for m, g in e["methods"].items()
-                       if m.startswith("maddpg_bc-coda-") and not is_adaptive(m.split("-", 2)[2]))
+        fixed = sorted(fixed_lambdas(e["methods"]).items())
         for arm, g in e["methods"].items():
             replay = arm.startswith("maddpg_bc-coda-") and g["diagnostics"].get("lambda_rule_replay")
             if not replay:

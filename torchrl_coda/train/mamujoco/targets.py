@@ -29,7 +29,7 @@ from torchrl_coda.train.mamujoco.paper import direction, paper_difference
 from torchrl_coda.train.mamujoco.summary import PAIRS, arm_label, datasets_of, pair_of
 
 __all__ = ["PRIMARY", "NON_INFERIORITY_MARGIN", "NEAR_BEST", "FOUR_ANT_STANDING_RETURN", "targets",
-           "targets_table", "headline", "percent"]
+           "targets_table", "headline", "percent", "fixed_lambdas", "ADAPTIVE_ARMS"]
 
 PRIMARY = ("2halfcheetah/Replay", *PAIRS[0])  # the group and the pair (a − b) named in advance
 NON_INFERIORITY_MARGIN = -0.05  # of the dataset's mean return
@@ -95,7 +95,8 @@ def _non_inferiority(summary: dict) -> list[dict]:
     return rows
 
 
-def _fixed_lambdas(methods: dict) -> dict[float, dict]:
+def fixed_lambdas(methods: dict) -> dict[float, dict]:
+    """The MADDPG+BC CODA arms of fixed λ among a group's ``methods``: ``{λ: arm entry}``."""
     out = {}
     for arm, g in methods.items():
         learner, method, *scale = arm.split("-", 2)
@@ -118,7 +119,7 @@ def _adaptive(summary: dict) -> list[dict]:
                 rows.append({"target": f"adaptive {name}: mean ≥ {arm_label(PAPER_LAMBDA)}'s", "group": group,
                              "measured": f"{auto['mean']:.1f} vs {methods[PAPER_LAMBDA]['mean']:.1f} ({percent(gap / ref if ref else None)})",
                              "verdict": "met" if gap >= 0 else "not met", "detail": ""})
-            fixed = _fixed_lambdas(methods)
+            fixed = fixed_lambdas(methods)
             if e.get("dataset") == "Medium" and fixed and ref:
                 best = max(fixed, key=lambda lam: fixed[lam]["mean"])
                 gap = (auto["mean"] - fixed[best]["mean"]) / ref
