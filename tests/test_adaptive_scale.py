@@ -170,6 +170,8 @@ def test_knee_rule_takes_the_smallest_lambda_with_its_share_of_the_gain():
     assert choose_scale(grid, [-math.inf, -5.0, -4.0, -1.0, -0.5, -1.0], rule="knee")[0] == 1  # unscorable lambda 0
     with pytest.raises(ValueError, match="rule"):
         choose_scale(grid, ll, rule="median")
+    with pytest.raises(ValueError, match="knee_fraction"):  # refused even where the unguided probe wins
+        choose_scale(grid, [-5.0, -6.0, -7.0, -8.0, -9.0, -9.0], rule="knee", knee_fraction=None)
     with pytest.raises(ValueError, match="rule must be one of"):
         AdaptiveScale(rule="median")
     with pytest.raises(ValueError, match="knee_fraction"):
