@@ -157,3 +157,27 @@ def test_realism_ablation_table_counts_each_rows_fit_flops(tmp_path):
     assert scaling["rows"] == ["obs_derived_w64_standard", "std_w96"] and scaling["exponent"] < 0
     ra.plot_compute_curve(scaling, tmp_path / "compute.png", results)
     assert (tmp_path / "compute.png").stat().st_size > 10_000
+
+
+def test_fit_histories_compares_fits_at_their_shared_steps(tmp_path):
+    """Two monitors, one stopped early: each keeps all its readings, the comparison is at the steps both
+    have, and a file that is not a monitor is refused by name."""
+    a = [{"step": s, "state_error": e, "val_loss": 0.5} for s, e in ((500, 1.8), (1000, 1.66), (1500, 1.6))]
+    b = [{"step": s, "state_error": e, "val_loss": 0.4} for s, e in ((1000, 0.87), (500, 1.14))]
+    (tmp_path / "a.json").write_text(json.dumps(a))
+    (tmp_path / "b.json").write_text(json.dumps(b))
+    out = tmp_path / "cmp.json"
+    subprocess.run([sys.executable, str(REPO / "benchmarks" / "fit_histories.py"), "--history",
+                    f"w64={tmp_path / 'a.json'}", "--history", f"w128={tmp_path / 'b.json'}", "--out", str(out)],
+                   check=True, timeout=timeout(120))
+    res = json.loads(out.read_text())
+    assert res["runs"]["w64"]["steps"] == [500, 1000, 1500] and res["runs"]["w128"]["steps"] == [500, 1000]
+    assert res["shared_steps"] == [500, 1000]
+    assert res["at_shared_steps"]["state_error"] == {"w64": [1.8, 1.66], "w128": [1.14, 0.87]}
+    assert "reward_error_rel" not in res["at_shared_steps"]  # neither monitor has it
+    assert out.with_suffix(".png").stat().st_size > 5_000
+    (tmp_path / "bad.json").write_text(json.dumps({"step": 1}))
+    bad = subprocess.run([sys.executable, str(REPO / "benchmarks" / "fit_histories.py"), "--history",
+                          f"x={tmp_path / 'bad.json'}", "--out", str(out)], capture_output=True, text=True,
+                         timeout=timeout(120))
+    assert bad.returncode != 0 and "bad.json: not a fit monitor history" in bad.stderr
