@@ -76,16 +76,15 @@ def main(argv=None) -> dict:
                    help="a fit monitor history, repeatable (default: none; at least one)")
     p.add_argument("--out", required=True, help="JSON to write; the PNG goes beside it (default: none)")
     a = p.parse_args(argv)
-    histories = {}
+    paths = {}
     for item in a.history:
         label, sep, path = item.partition("=")
         if not sep or not label or not path:
             p.error(f"--history takes LABEL=PATH, got {item!r}")
-        if label in histories:
+        if label in paths:
             p.error(f"--history label {label!r} given twice")
-        histories[label] = read_history(path)
-    result = {"histories": {label: item.partition("=")[2] for label, item in
-                            zip(histories, a.history)}, **compare(histories)}
+        paths[label] = path
+    result = {"histories": paths, **compare({label: read_history(path) for label, path in paths.items()})}
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=1))
