@@ -200,6 +200,10 @@ def test_targets_are_measured_and_judged(runs):
     assert knee["verdict"] == "met" and "-0.5 % against λ = 1" in knee["measured"]
     go = next(r for r in rows if r["target"].startswith("4Ant"))
     assert go["verdict"] == "met" and "990.0 (95 % CI 947.0 … 1033.0)" in go["measured"]  # 990 ± 4.303 × 10
+    assert "terminated" not in go["measured"]  # runs that did not record it: nothing claimed
+    ant["methods"]["maddpg_bc-none"]["diagnostics"].update(terminated_episode_fraction=0.04, mean_episode_length=981.5)
+    go = next(r for r in targets({"4ant/Replay": ant}) if r["target"].startswith("4Ant"))
+    assert "10 % of episodes failed, 4 % terminated (mean length 982 steps)" in go["measured"]
     assert rows[0]["verdict"] == "not shown" and rows[0]["measured"] == "not run"  # no Replay primary pair
     ant["methods"]["maddpg_bc-none"].update(mean=900.0)
     assert next(r for r in targets({"4ant/Replay": ant}) if r["target"].startswith("4Ant"))["verdict"] == "not met"

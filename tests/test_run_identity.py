@@ -45,10 +45,13 @@ def test_final_evaluation_plays_final_eval_episodes_and_records_each(tiny_vault,
     # the critic's on-policy value at each final episode's first step, beside its discounted return
     final = s["evals"][-1]
     assert len(final["critic_q0"]) == 3 and len(final["discounted_returns"]) == 3
+    # HalfCheetah never terminates: every episode runs to the time limit, and the summary says so
+    assert final["lengths"] == [20, 20, 20] and final["terminated"] == [False, False, False]
     assert "critic_q0" not in s["evals"][0]  # intermediate evaluations do not score the critic
     d = summarise(collect_runs(cfg.out_dir), q_reference=False)["2halfcheetah/Tiny"]["methods"]["maddpg_bc-none"]
     d = d["diagnostics"]
     q, g = sum(final["critic_q0"]) / 3, sum(final["discounted_returns"]) / 3
+    assert d["terminated_episode_fraction"] == 0.0 and d["mean_episode_length"] == 20.0
     assert d["on_policy_value_error"] == pytest.approx(q - g) and d["on_policy_value_error_rel"] == pytest.approx((q - g) / abs(g))
     assert "| 2halfcheetah/Tiny | MADDPG+BC |" in critic_table({"2halfcheetah/Tiny": {"methods": {"maddpg_bc-none": {
         "label": "MADDPG+BC", "diagnostics": d}}}})
@@ -68,6 +71,23 @@ def test_discounted_return_of_an_episode(tiny_vault, tmp_path):
     assert all(e["state0"].shape == (17,) and e["action0"].shape == (2, 3) for e in halved)
     # Σ_t 0.5^t r_t: a 6-step episode's rewards are bounded, so it differs from the plain sum
     assert any(abs(e["discounted_return"] - e["return"]) > 1e-6 for e in halved)
+
+
+def test_evaluation_records_an_early_end_as_terminated():
+    """An Ant whose torso starts outside a narrowed healthy range ([0.9, 1]; it starts near 0.75) is
+    ended by the task on its first step: length 1, ``terminated``; with the time limit first, not."""
+    pytest.importorskip("gymnasium_robotics")
+    from torchrl_coda.envs.mamujoco import make_mamujoco_env
+    from torchrl_coda.modules.gru_actor import GRUActor, GRUActorConfig
+    from torchrl_coda.train.mamujoco.env import evaluate_episodes
+
+    actor = GRUActor(GRUActorConfig(4, 42, 2))
+    for z_range, (length, terminated) in (((0.9, 1.0), (1, True)), ((0.2, 1.0), (3, False))):
+        env = make_mamujoco_env("Ant", "4x2", seed=0, episode_seeds=True, max_steps=3, healthy_z_range=z_range)
+        env.append_transform(actor.make_tensordict_primer())
+        played = evaluate_episodes(actor, env, 2)
+        env.close()
+        assert [(e["length"], e["terminated"]) for e in played] == [(length, terminated)] * 2, z_range
 
 
 def _env(make_env, cfg, actor):

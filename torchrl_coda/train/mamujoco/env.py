@@ -56,10 +56,11 @@ def evaluate_episodes(actor: GRUActor, env, episodes: int, gamma: float = 0.99) 
     """``episodes`` deterministic episodes (GRU state carried by the env's primer), one dict each.
 
     Returns:
-        ``{"return", "discounted_return", "state0", "action0"}``: the team return, its discounted
-        sum ``Σ_t γ^t r_t`` (the Monte-Carlo value of the episode's first state under the actor), and the
-        first step's global state ``[S]`` and joint action ``[N, A]`` (what a critic scores as
-        ``Q(s_0, π(s_0))``).
+        ``{"return", "discounted_return", "length", "terminated", "state0", "action0"}``: the team
+        return, its discounted sum ``Σ_t γ^t r_t`` (the Monte-Carlo value of the episode's first state
+        under the actor), the number of steps played, whether the task ended the episode (``terminated``
+        on the last step, e.g. an unhealthy Ant, as opposed to the time limit), and the first step's
+        global state ``[S]`` and joint action ``[N, A]`` (what a critic scores as ``Q(s_0, π(s_0))``).
     """
     out = []
     with set_exploration_type(ExplorationType.DETERMINISTIC), set_recurrent_mode(False):
@@ -68,6 +69,7 @@ def evaluate_episodes(actor: GRUActor, env, episodes: int, gamma: float = 0.99) 
             reward = ro["next", "agent", "reward"][..., 0, 0].double()
             discount = gamma ** torch.arange(reward.shape[0], dtype=torch.float64)
             out.append({"return": float(reward.sum()), "discounted_return": float((discount * reward).sum()),
+                        "length": int(reward.shape[0]), "terminated": bool(ro["next", "terminated"][-1].any()),
                         "state0": ro["state"][0].float(), "action0": ro["agent", "action"][0].float()})
     return out
 

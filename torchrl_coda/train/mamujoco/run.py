@@ -240,7 +240,8 @@ class _Run:
     def evaluate(self, episodes: int, final: bool = False) -> dict:
         """``episodes`` deterministic episodes, episode k seeded ``eval_seed + k`` (the same for every arm).
 
-        The final evaluation of a run with a critic also scores each episode's first step,
+        Every episode's return, length and ``terminated`` flag are recorded (``returns``, ``lengths``,
+        ``terminated``). The final evaluation of a run with a critic also scores each episode's first step,
         ``min_k Q_k(s_0, π(s_0))``, beside the episode's discounted return (``critic_q0``,
         ``discounted_returns``): the critic's on-policy value error, which CODA's argument predicts is
         smaller when the critic is trained on on-policy data.
@@ -252,7 +253,8 @@ class _Run:
         played = evaluate_episodes(self.actor, env, episodes, gamma=gamma)
         env.close()
         returns = [e["return"] for e in played]
-        entry = {"step": self.step, "returns": returns, "mean": sum(returns) / max(len(returns), 1)}
+        entry = {"step": self.step, "returns": returns, "mean": sum(returns) / max(len(returns), 1),
+                 "lengths": [e["length"] for e in played], "terminated": [e["terminated"] for e in played]}
         if final and self.opt_critic is not None and played:
             with torch.no_grad():
                 state = torch.stack([e["state0"] for e in played])[:, None].to(self.device)  # [E, 1, S]

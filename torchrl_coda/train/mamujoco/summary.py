@@ -243,6 +243,7 @@ def summarise(runs: Sequence[dict], at: int | None = None, q_reference: bool = T
                 "failed_episode_fraction": (sum(x < FAILED_FRACTION * ref for x in episodes) / len(episodes)
                                             if ref and episodes else None),
                 "median_episode_return": sorted(episodes)[len(episodes) // 2] if episodes else None,
+                **_episode_ends(rs),
                 **_on_policy_value_error(rs),
             }
             last_q = [next((h["q_data"] for h in reversed(r["history"]) if "q_data" in h), None) for r in rs]
@@ -296,6 +297,16 @@ def paired_differences(methods: dict, dataset_mean: float | None = None, pairs=P
 def pair_of(entry: dict, a: str, b: str) -> dict | None:
     """The paired difference ``a − b`` of a summary group (:func:`paired_differences`), or ``None``."""
     return next((p for p in entry.get("paired", []) if p["a"] == a and p["b"] == b), None)
+
+
+def _episode_ends(rs: Sequence[dict]) -> dict:
+    """Over the final evaluation episodes of ``rs``: the share that the task ended (``terminated``, e.g.
+    an unhealthy Ant, as opposed to the time limit) and the mean episode length; ``None`` for runs
+    that did not record them."""
+    terminated = [t for r in rs for t in r["_final"].get("terminated", [])]
+    lengths = [n for r in rs for n in r["_final"].get("lengths", [])]
+    return {"terminated_episode_fraction": sum(terminated) / len(terminated) if terminated else None,
+            "mean_episode_length": sum(lengths) / len(lengths) if lengths else None}
 
 
 def _run_seconds(run: dict) -> float:

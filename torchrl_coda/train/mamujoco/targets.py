@@ -142,6 +142,10 @@ def _four_ant(summary: dict) -> dict | None:
         ci = f" (95 % CI {g['mean'] - t * g['se']:.1f} … {g['mean'] + t * g['se']:.1f})"
     failed = g["diagnostics"].get("failed_episode_fraction")
     failed_text = "" if failed is None else f"; {100 * failed:.0f} % of episodes failed"
+    terminated = g["diagnostics"].get("terminated_episode_fraction")
+    if terminated is not None:
+        failed_text += (f", {100 * terminated:.0f} % terminated (mean length "
+                        f"{g['diagnostics']['mean_episode_length']:.0f} steps)")
     return {"target": f"4Ant go/no-go: {arm_label(NONE)} above {FOUR_ANT_STANDING_RETURN:.0f}", "group": "4ant/Replay",
             "measured": f"{g['mean']:.1f}{ci}, n = {n} seeds{failed_text}",
             "verdict": "not shown" if n < 3 else ("met" if g["mean"] > FOUR_ANT_STANDING_RETURN else "not met"),
