@@ -236,6 +236,16 @@ def test_summary_command_rewrites_the_marked_sections(runs, tmp_path):
         mod.main(["--out-dir", str(runs), "--results", str(out), "--headline", str(readme)])
 
 
+def test_results_section_says_when_no_pair_has_run():
+    from torchrl_coda.train.mamujoco.summary_tables import results_section
+
+    ant = _group("Replay", 806.0, {"maddpg_bc-none": (990.0, 10.0, [980.0, 990.0, 1000.0])})
+    ant["scenario"] = "4ant"
+    text = results_section({"4ant/Replay": ant}, "cmd")
+    assert "None yet: no vault has two arms of a pair." in text and "| dataset | difference |" not in text
+    assert "4Ant go/no-go" in text
+
+
 def test_marked_part_keeps_its_list_item_indentation():
     from torchrl_coda.train.mamujoco.summary_tables import marker, replace_marked
 

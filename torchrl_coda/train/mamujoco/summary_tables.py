@@ -273,9 +273,13 @@ def results_section(summary: dict, command: str, figures: Sequence[str] = ()) ->
              "The paper's Table 1 beside ours (other datasets of the same tasks: compare directions, not levels):",
              "", paper_table(summary), "", "The targets:", "", targets_table(targets(summary)), "",
              "The paired differences over matched seeds (95 % t intervals, n − 1 degrees of freedom):", "",
-             paired_table(summary), ""]
+             paired_table(summary) if _has_pairs(summary) else "None yet: no vault has two arms of a pair.", ""]
     lines += [f"![{Path(f).stem}]({f})" for f in figures]
     return "\n".join(lines).rstrip() + "\n"
+
+
+def _has_pairs(summary: dict) -> bool:
+    return any(summary[ds].get("paired") for ds in datasets_of(summary))
 
 
 def marker(name: str) -> tuple[str, str]:
