@@ -2,7 +2,7 @@
 
     python benchmarks/fit_histories.py \\
         --history w64=results/realism/4ant/Replay/fit_history_partial.json \\
-        --history w128=results/realism/4ant/Replay/fit_history_w128_partial.json \\
+        --history w128=results/realism/4ant/Replay/fit_history_w128.json \\
         --out benchmarks/results/fit_histories_4ant_replay.json
 
 Each ``--history`` is ``label=path`` of a fit's monitor (the ``<model>_fit.json`` list that
