@@ -53,6 +53,9 @@ VARIANTS: dict[str, dict] = {
     "std_w64_levels3": {**_STD, "unet": {"dim": 64, "dim_mults": [1, 2, 4]}},
     "std_w64_attn": {**_STD, "unet": {"dim": 64, "attention_heads": 4}},
     "std_w64_b512": {**_STD, "batch_size": 512},
+    # each channel in the smaller of its std and its one-step change's std (root height x2.6, pitch x7.1
+    # on Replay), sigma_data pinned at the z-score's 1 so that the other channels see the same preconditioning
+    "std_w64_step": {**_STD, "normalizer": "step", "sigma_data": 1.0},
     "std_w96_attn": {**_STD, "unet": {"dim": 96, "attention_heads": 4}},
     "std_w64_8k": {**_STD, "fit_steps": 8000},
     # sampling only (the 8000-step model): no churn at all, or churn only below sigma = S_max, so that
@@ -99,6 +102,7 @@ CHANGES = {
     "std_w64_levels3": "obs_derived_w64_standard + a third level (1, 2, 4)",
     "std_w64_attn": "obs_derived_w64_standard + 4-head self-attention over time after the middle block",
     "std_w64_b512": "obs_derived_w64_standard + batch 512 (twice the windows per step)",
+    "std_w64_step": "obs_derived_w64_standard + each channel in the smaller of its std and its one-step change's (sigma_data 1)",
     "std_w96_attn": "std_w96 + 4-head self-attention over time after the middle block (fitted in three sittings beside other jobs: its seconds count the last 2000 steps only)",
     "std_w64_8k": "obs_derived_w64_standard + 8000 steps",
     "std_w64_8k_ode": "std_w64_8k sampled without churn",

@@ -181,3 +181,30 @@ def test_fit_histories_compares_fits_at_their_shared_steps(tmp_path):
                           f"x={tmp_path / 'bad.json'}", "--out", str(out)], capture_output=True, text=True,
                          timeout=timeout(120))
     assert bad.returncode != 0 and "bad.json: not a fit monitor history" in bad.stderr
+
+
+def test_physics_sensitivity_measures_noise_in_the_reports_units(tmp_path):
+    """Real windows re-simulate to 0; noise on s_{t+1} alone comes back as itself (the unit check); more
+    noise is more error; one entry at a time gives one figure per kinematic entry; JSON and PNG are written."""
+    import pytest
+
+    pytest.importorskip("gymnasium_robotics")
+    pytest.importorskip("tensorstore")
+    from helpers import tiny_mamujoco_vault
+
+    vault = tiny_mamujoco_vault(tmp_path)
+    out = tmp_path / "sens.json"
+    cmd = [sys.executable, str(REPO / "benchmarks" / "physics_sensitivity.py"), "--vault", vault, "--dataset", "Tiny",
+           "--held-out-episodes", "1", "--horizon", "5", "--transitions", "20", "--eps", "0.01", "0.1",
+           "--kinds", "all", "next", "start_qpos", "--single-dims", "0.05", "--out", str(out)]
+    proc = subprocess.run(cmd, cwd=REPO, env={**os.environ, "OMP_NUM_THREADS": "1"}, capture_output=True, text=True,
+                          timeout=timeout(180))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    d = json.loads(out.read_text())
+    assert d["floor"] < 1e-4 and d["transitions"] == 20 and d["kinematic_dim"] == 17 and d["position_dim"] == 8
+    small, large = d["results"]["next"]  # the error of s_{t+1} + eps std is eps std (one noise draw, scaled)
+    assert abs(small["gain"] - 1) < 0.2 and abs(large["gain"] - small["gain"]) < 1e-6
+    err = [r["state_error"] for r in d["results"]["all"]]
+    assert 0 < err[0] < err[1]
+    assert len(d["single_dims"]["state_error"]) == 17 and min(d["single_dims"]["state_error"]) > 0
+    assert out.with_suffix(".png").stat().st_size > 10_000

@@ -94,3 +94,62 @@ def test_errors():
         n.fit(torch.tensor([[0.0, float("nan")], [1.0, 2.0]]))
     with pytest.raises(ValueError, match=r"\[T, 2\]"):
         n.fit(torch.zeros(4, 3))
+
+
+def test_step_unit_is_the_smaller_of_spread_and_one_step_change():
+    """normalizer="step": a channel that moves little per step is measured in its step, a jumpy one
+    keeps its std, a constant one stays exact; the map is affine and inverts; steps are required."""
+    from torchrl_coda.data.normalization import StandardNormalizer, make_normalizer
+
+    g = torch.Generator().manual_seed(0)
+    slow = torch.cumsum(torch.randn(3000, generator=g) * 0.01, 0)  # a root's pitch: drifts slowly
+    jumpy = torch.randn(3000, generator=g)  # a joint velocity: decorrelates within a step
+    x = torch.stack([slow, jumpy, torch.full_like(slow, 4.0)], 1).double()
+    steps = x[1:] - x[:-1]
+    norm = make_normalizer("step", 3).fit(x, steps=steps)
+    spread, step = x.std(0, correction=0), steps.std(0, correction=0)
+    torch.testing.assert_close(norm.std[0], step[0])  # 0.01-ish, not the drift's spread
+    assert float(norm.std[0]) < 0.2 * float(spread[0])
+    torch.testing.assert_close(norm.std[1], spread[1])  # its step (about sqrt 2 x) is wider: the std stays
+    assert bool(norm.constant[2])
+    z = norm(x.T[None])
+    torch.testing.assert_close(norm.inverse(z)[0].T, x)
+    assert bool((norm.inverse(torch.randn(2, 3, 5))[:, 2] == 4.0).all())
+    with pytest.raises(ValueError, match="needs steps"):
+        make_normalizer("step", 3).fit(x)
+    with pytest.raises(ValueError, match="unit must be"):
+        StandardNormalizer(3, unit="delta")
+    # the z-score ignores steps: the same std as without them
+    torch.testing.assert_close(make_normalizer("standard", 3).fit(x, steps=steps).std, spread.clamp_min(1e-3))
+
+
+def test_model_with_the_step_unit_fits_on_steps_inside_episodes_and_reloads(tmp_path):
+    """A model's "step" normaliser reads one-step changes inside windows only (never across an episode
+    end), is no wider than the z-score on any channel, and a saved model samples the same after loading."""
+    from tiny_models import mamujoco_data, tiny_config
+    from torchrl_coda import DiffusionConfig, TrajectoryDiffusion
+    from torchrl_coda.diffusion.unet1d import UNet1DConfig
+
+    data = mamujoco_data()
+    step = TrajectoryDiffusion.from_data(data, tiny_config(6, unet=UNet1DConfig(dim=16), batch_size=32,
+                                                          normalizer="step"), seed=0)
+    zscore = TrajectoryDiffusion.from_data(data, tiny_config(6, unet=UNet1DConfig(dim=16), batch_size=32,
+                                                            normalizer="standard"), seed=0)
+    assert bool((step.normalizer.std <= zscore.normalizer.std + 1e-12).all())
+    # the expected units, from the episodes' own one-step changes
+    raw = step._data["raw"]
+    ep = data["episode"]
+    inside = (ep[1:] == ep[:-1]).nonzero().flatten()
+    starts = step._data["starts"]
+    rows = torch.unique((starts[:, None] + torch.arange(5)).reshape(-1))
+    assert set(rows.tolist()) <= set(inside.tolist())
+    expected = torch.minimum(zscore.normalizer.std, (raw[rows + 1] - raw[rows]).double().std(0, correction=0))
+    varies = ~step.normalizer.constant
+    torch.testing.assert_close(step.normalizer.std[varies], expected[varies])
+    step.fit(steps=3, generator=torch.Generator().manual_seed(0), progress=False, checkpoint_path=tmp_path / "m.pt")
+    a = step.sample(6, generator=torch.Generator().manual_seed(1))
+    again = TrajectoryDiffusion.load(tmp_path / "m.pt")
+    assert again.config.normalizer == "step" and again.normalizer.unit == "step"
+    torch.testing.assert_close(again.sample(6, generator=torch.Generator().manual_seed(1))["state"], a["state"])
+    with pytest.raises(ValueError, match="one of"):
+        DiffusionConfig(normalizer="delta")

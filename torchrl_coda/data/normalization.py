@@ -167,15 +167,25 @@ class StandardNormalizer(nn.Module):
     (a contact force of a body that never touches anything) is ``constant``: its inverse is that
     value exactly, whatever the network outputs.
 
+    With ``unit="step"`` a channel's unit is the smaller of its std and the std of its one-step
+    change ``x_{t+1} - x_t`` within episodes (``fit(data, steps=...)``). A channel that moves little
+    per step against its spread (HalfCheetah's root height and pitch: 0.39 and 0.14 of their std in
+    the Replay vault) is then larger in the network's units, so an error of the same size in those
+    units is that much smaller in the data's. The simulator is most sensitive to exactly those entries
+    (``benchmarks/physics_sensitivity.py``): a wrong pitch puts a foot into the ground.
+
     Args:
         num_channels: C.
         channel_dim: which axis holds the channels (``-2`` for ``[B, C, H]`` trajectories).
         min_std: floor on a channel's std (a constant channel, e.g. ``terminated`` in HalfCheetah).
+        unit: ``"std"`` (z-score) or ``"step"`` (the smaller of the std and the one-step change's).
     """
 
-    def __init__(self, num_channels: int, channel_dim: int = -2, min_std: float = 1e-3):
+    def __init__(self, num_channels: int, channel_dim: int = -2, min_std: float = 1e-3, unit: str = "std"):
         super().__init__()
-        self.channel_dim, self.min_std = channel_dim, min_std
+        if unit not in ("std", "step"):
+            raise ValueError(f"StandardNormalizer unit must be 'std' or 'step', got {unit!r}")
+        self.channel_dim, self.min_std, self.unit = channel_dim, min_std, unit
         self.register_buffer("mean", torch.zeros(num_channels, dtype=torch.float64))
         self.register_buffer("std", torch.ones(num_channels, dtype=torch.float64))
         self.register_buffer("constant", torch.zeros(num_channels, dtype=torch.bool))
@@ -191,12 +201,26 @@ class StandardNormalizer(nn.Module):
         return self.mean.shape[0]
 
     @torch.no_grad()
-    def fit(self, data: torch.Tensor) -> "StandardNormalizer":
-        """Fit on flat data ``[T, C]`` (same errors as :meth:`CDFNormalizer.fit`)."""
+    def fit(self, data: torch.Tensor, steps: torch.Tensor | None = None) -> "StandardNormalizer":
+        """Fit on flat data ``[T, C]`` (same errors as :meth:`CDFNormalizer.fit`).
+
+        Args:
+            data: the transitions' channels.
+            steps: ``[M, C]`` one-step changes ``x_{t+1} - x_t`` within episodes; required with
+                ``unit="step"`` (``ValueError`` without), ignored with ``unit="std"``.
+        """
         _check_fit_data(data, self.num_channels, "StandardNormalizer")
         d = data.to(torch.float64)
         self.mean.copy_(d.mean(0))
         std = d.std(0, correction=0)
+        if self.unit == "step":
+            if steps is None or steps.ndim != 2 or steps.shape[1] != self.num_channels or steps.shape[0] < 2:
+                raise ValueError(
+                    f"StandardNormalizer(unit='step') needs steps [M >= 2, C={self.num_channels}] (one-step changes "
+                    f"within episodes), got {None if steps is None else list(steps.shape)}"
+                )
+            step = steps.to(torch.float64).std(0, correction=0)
+            std = torch.where(step > self.min_std, torch.minimum(std, step), std)
         self.constant.copy_((d == d[:1]).all(0))
         self.std.copy_(std.clamp_min(self.min_std))
         self.fitted.fill_(True)
@@ -230,13 +254,16 @@ class StandardNormalizer(nn.Module):
 
 
 #: the normalisers a ``DiffusionConfig`` can name
-NORMALIZERS = ("cdf", "standard")
+NORMALIZERS = ("cdf", "standard", "step")
 
 
 def make_normalizer(kind: str, num_channels: int, num_knots: int = 1024) -> nn.Module:
-    """The normaliser named ``kind`` (``"cdf"``: the paper's; ``"standard"``: affine z-score)."""
+    """The normaliser named ``kind`` (``"cdf"``: the paper's; ``"standard"``: affine z-score;
+    ``"step"``: affine, each channel in the smaller of its std and its one-step change's)."""
     if kind == "cdf":
         return CDFNormalizer(num_channels, num_knots)
     if kind == "standard":
         return StandardNormalizer(num_channels)
+    if kind == "step":
+        return StandardNormalizer(num_channels, unit="step")
     raise ValueError(f"unknown normalizer {kind!r}; choose one of {list(NORMALIZERS)}")

@@ -49,7 +49,10 @@ class DiffusionConfig:
         ema_decay: decay of the weight EMA used for sampling.
         num_knots: CDF knots per channel.
         normalizer: ``"standard"`` (default: per-channel z-score, which keeps linear links
-            between channels linear) or ``"cdf"`` (the paper's CDF + logit normaliser).
+            between channels linear), ``"step"`` (affine as well, each channel in the smaller of
+            its std and the std of its one-step change: channels that move little per step, such
+            as a root's height and pitch, are magnified) or ``"cdf"`` (the paper's CDF + logit
+            normaliser).
         state_differences: generate each window's first state and its one-step state differences
             ``(z_t - z_{t-1}) / sd`` instead of the states (normalised units;
             :mod:`torchrl_coda.data.state_differences`); the physics ``s_{t+1} - s_t`` is then
@@ -97,7 +100,7 @@ class DiffusionConfig:
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"DiffusionConfig.lr_schedule must be 'constant' or 'cosine', got {self.lr_schedule!r}")
         if self.normalizer not in NORMALIZERS:
-            raise ValueError(f"DiffusionConfig.normalizer must be 'cdf' or 'standard', got {self.normalizer!r}")
+            raise ValueError(f"DiffusionConfig.normalizer must be one of {list(NORMALIZERS)}, got {self.normalizer!r}")
         for name in ("lr", "batch_size", "sample_batch_size", "trace_min_batch"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"DiffusionConfig.{name} must be > 0, got {getattr(self, name)}")

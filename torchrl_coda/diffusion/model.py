@@ -166,6 +166,16 @@ class TrajectoryDiffusion(torch.nn.Module):
         return z if self.coords is None else self.coords(z)
 
     # ------------------------------------------------------------------ data
+    def _normaliser_steps(self, flat: torch.Tensor, starts: torch.Tensor, h: int) -> dict:
+        """``{"steps": [M, C]}``, every one-step change inside a window, for a normaliser whose unit is
+        the step (``normalizer="step"``); ``{}`` for the others."""
+        if getattr(self.normalizer, "unit", "std") != "step":
+            return {}
+        if h < 2:
+            raise ValueError("DiffusionConfig(normalizer='step') needs windows of horizon >= 2 (a one-step change)")
+        rows = torch.unique((starts.to(flat.device)[:, None] + torch.arange(h - 1, device=flat.device)).reshape(-1))
+        return {"steps": flat[rows + 1] - flat[rows]}
+
     def prepare_data(self, data) -> None:
         """Validate offline transitions, fit the normaliser (once) and index the windows.
 
@@ -184,7 +194,7 @@ class TrajectoryDiffusion(torch.nn.Module):
                     "" if bool(self.normalizer.fitted) else " (fitting the CDF normaliser first)")
         first = not bool(self.normalizer.fitted)
         if first:
-            self.normalizer.fit(flat)
+            self.normalizer.fit(flat, **self._normaliser_steps(flat, starts, h))
         z = self.normalizer(flat.T).T.contiguous()  # the normalised data, computed once
         seen = z
         if self.coords is not None and not bool(self.coords.fitted):  # differences never cross an episode
