@@ -56,6 +56,13 @@ VARIANTS: dict[str, dict] = {
     # each channel in the smaller of its std and its one-step change's std (root height x2.6, pitch x7.1
     # on Replay), sigma_data pinned at the z-score's 1 so that the other channels see the same preconditioning
     "std_w64_step": {**_STD, "normalizer": "step", "sigma_data": 1.0},
+    # the same on std_w64_pmean (P_mean -0.5 trains more at the high noise where the magnified channels'
+    # spread between windows is set), and sampled with churn below sigma 5
+    "std_w64_pmean_step": {**_STD, "loss": {"P_mean": -0.5}, "normalizer": "step", "sigma_data": 1.0},
+    "std_w64_pmean_step_smax5": {"reuse": "std_w64_pmean_step", "sampler": {"S_max": 5.0}},
+    # default_w64's recipe (8000 steps, cosine, P_mean -0.5, churn below sigma 5) with the step unit, fitted here
+    "default_w64_step": {**_STD, "fit_steps": 8000, "lr_schedule": "cosine", "loss": {"P_mean": -0.5},
+                         "sampler": {"S_max": 5.0}, "normalizer": "step", "sigma_data": 1.0},
     "std_w96_attn": {**_STD, "unet": {"dim": 96, "attention_heads": 4}},
     "std_w64_8k": {**_STD, "fit_steps": 8000},
     # sampling only (the 8000-step model): no churn at all, or churn only below sigma = S_max, so that
@@ -102,7 +109,11 @@ CHANGES = {
     "std_w64_levels3": "obs_derived_w64_standard + a third level (1, 2, 4)",
     "std_w64_attn": "obs_derived_w64_standard + 4-head self-attention over time after the middle block",
     "std_w64_b512": "obs_derived_w64_standard + batch 512 (twice the windows per step)",
-    "std_w64_step": "obs_derived_w64_standard + each channel in the smaller of its std and its one-step change's (sigma_data 1)",
+    "std_w64_step": "obs_derived_w64_standard + each channel in the smaller of its std and its one-step change's "
+                    "(sigma_data 1; fitted on an AVX2-only EPYC beside three other jobs: its seconds are not comparable)",
+    "std_w64_pmean_step": "std_w64_pmean + the step unit (sigma_data 1; fitted as std_w64_step)",
+    "std_w64_pmean_step_smax5": "std_w64_pmean_step, churn below sigma 5",
+    "default_w64_step": "default_w64's recipe + the step unit (sigma_data 1; fitted by this script, as std_w64_step)",
     "std_w96_attn": "std_w96 + 4-head self-attention over time after the middle block (fitted in three sittings beside other jobs: its seconds count the last 2000 steps only)",
     "std_w64_8k": "obs_derived_w64_standard + 8000 steps",
     "std_w64_8k_ode": "std_w64_8k sampled without churn",
