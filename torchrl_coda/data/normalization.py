@@ -172,7 +172,7 @@ class StandardNormalizer(nn.Module):
     per step against its spread (HalfCheetah's root height and pitch: 0.39 and 0.14 of their std in
     the Replay vault) is then larger in the network's units, so an error of the same size in those
     units is that much smaller in the data's. The simulator is most sensitive to exactly those entries
-    (``benchmarks/physics_sensitivity.py``): a wrong pitch puts a foot into the ground.
+    (``benchmarks/physics_sensitivity.py``).
 
     Args:
         num_channels: C.

@@ -169,7 +169,7 @@ class TrajectoryDiffusion(torch.nn.Module):
     def _normaliser_steps(self, flat: torch.Tensor, starts: torch.Tensor, h: int) -> dict:
         """``{"steps": [M, C]}``, every one-step change inside a window, for a normaliser whose unit is
         the step (``normalizer="step"``); ``{}`` for the others."""
-        if getattr(self.normalizer, "unit", "std") != "step":
+        if self.config.normalizer != "step":
             return {}
         if h < 2:
             raise ValueError("DiffusionConfig(normalizer='step') needs windows of horizon >= 2 (a one-step change)")
