@@ -208,3 +208,28 @@ def test_physics_sensitivity_measures_noise_in_the_reports_units(tmp_path):
     assert 0 < err[0] < err[1]
     assert len(d["single_dims"]["state_error"]) == 17 and min(d["single_dims"]["state_error"]) > 0
     assert out.with_suffix(".png").stat().st_size > 10_000
+
+
+def test_state_tails_gives_each_kinematic_entrys_step_over_its_std(tmp_path):
+    """On a 2HalfCheetah vault (no contact part) the rest is None and step_to_std has one ratio per
+    kinematic entry, equal to the one computed from the episodes' own consecutive rows."""
+    import pytest
+
+    pytest.importorskip("gymnasium_robotics")
+    pytest.importorskip("tensorstore")
+    from helpers import tiny_mamujoco_vault
+    from torchrl_coda.realism import vault_transitions
+
+    vault = tiny_mamujoco_vault(tmp_path)
+    out = tmp_path / "tails.json"
+    proc = subprocess.run([sys.executable, str(REPO / "benchmarks" / "state_tails.py"), "--vault", vault, "--dataset",
+                           "Tiny", "--kinematic", "17", "--out", str(out)], cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout(120))
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    d = json.loads(out.read_text())
+    assert d["rest"] is None and len(d["step_to_std"]) == 17
+    data = vault_transitions(vault, "Tiny")
+    s, ep = data["state"].double(), data["episode"]
+    step = (s[1:] - s[:-1])[ep[1:] == ep[:-1]]
+    expected = (step.std(0) / s.std(0))[:17]
+    assert torch.allclose(torch.tensor(d["step_to_std"], dtype=torch.float64), expected, atol=1e-4)
