@@ -121,6 +121,14 @@ def test_step_unit_is_the_smaller_of_spread_and_one_step_change():
         StandardNormalizer(3, unit="delta")
     # the z-score ignores steps: the same std as without them
     torch.testing.assert_close(make_normalizer("standard", 3).fit(x, steps=steps).std, spread.clamp_min(1e-3))
+    # "step_sqrt": the geometric mean of the std and the step unit, between the two
+    capped = make_normalizer("step_sqrt", 3).fit(x, steps=steps)
+    torch.testing.assert_close(capped.std[0], (spread[0] * step[0]).sqrt())
+    assert float(norm.std[0]) < float(capped.std[0]) < float(spread[0])
+    torch.testing.assert_close(capped.std[1], spread[1])  # no magnification where the step is wider
+    torch.testing.assert_close(capped.inverse(capped(x.T[None]))[0].T, x)
+    with pytest.raises(ValueError, match="'step_sqrt'.*needs steps"):
+        make_normalizer("step_sqrt", 3).fit(x)
 
 
 def test_model_with_the_step_unit_fits_on_steps_inside_episodes_and_reloads(tmp_path):

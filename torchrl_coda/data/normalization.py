@@ -156,6 +156,10 @@ class CDFNormalizer(nn.Module):
         return self.inverse_cdf(torch.sigmoid(z.double()), channels).to(z.dtype)
 
 
+#: the units a StandardNormalizer can measure a channel in
+STANDARD_UNITS = ("std", "step", "step_sqrt")
+
+
 class StandardNormalizer(nn.Module):
     """Per-channel affine normaliser ``z = (x - mean_c) / std_c``, the ablation against the CDF one.
 
@@ -172,19 +176,22 @@ class StandardNormalizer(nn.Module):
     per step against its spread (HalfCheetah's root height and pitch: 0.39 and 0.14 of their std in
     the Replay vault) is then larger in the network's units, so an error of the same size in those
     units is that much smaller in the data's. The simulator is most sensitive to exactly those entries
-    (``benchmarks/physics_sensitivity.py``).
+    (``benchmarks/physics_sensitivity.py``). ``unit="step_sqrt"`` caps that magnification at its square
+    root: the unit is the geometric mean ``sqrt(std * min(std, step std))`` (pitch x2.7 instead of x7.1
+    on Replay), a middle way between the z-score and the step unit.
 
     Args:
         num_channels: C.
         channel_dim: which axis holds the channels (``-2`` for ``[B, C, H]`` trajectories).
         min_std: floor on a channel's std (a constant channel, e.g. ``terminated`` in HalfCheetah).
-        unit: ``"std"`` (z-score) or ``"step"`` (the smaller of the std and the one-step change's).
+        unit: ``"std"`` (z-score), ``"step"`` (the smaller of the std and the one-step change's) or
+            ``"step_sqrt"`` (the geometric mean of the std and the ``"step"`` unit).
     """
 
     def __init__(self, num_channels: int, channel_dim: int = -2, min_std: float = 1e-3, unit: str = "std"):
         super().__init__()
-        if unit not in ("std", "step"):
-            raise ValueError(f"StandardNormalizer unit must be 'std' or 'step', got {unit!r}")
+        if unit not in STANDARD_UNITS:
+            raise ValueError(f"StandardNormalizer unit must be one of {list(STANDARD_UNITS)}, got {unit!r}")
         self.channel_dim, self.min_std, self.unit = channel_dim, min_std, unit
         self.register_buffer("mean", torch.zeros(num_channels, dtype=torch.float64))
         self.register_buffer("std", torch.ones(num_channels, dtype=torch.float64))
@@ -207,20 +214,21 @@ class StandardNormalizer(nn.Module):
         Args:
             data: the transitions' channels.
             steps: ``[M, C]`` one-step changes ``x_{t+1} - x_t`` within episodes; required with
-                ``unit="step"`` (``ValueError`` without), ignored with ``unit="std"``.
+                ``unit="step"`` or ``"step_sqrt"`` (``ValueError`` without), ignored with ``unit="std"``.
         """
         _check_fit_data(data, self.num_channels, "StandardNormalizer")
         d = data.to(torch.float64)
         self.mean.copy_(d.mean(0))
         std = d.std(0, correction=0)
-        if self.unit == "step":
+        if self.unit != "std":
             if steps is None or steps.ndim != 2 or steps.shape[1] != self.num_channels or steps.shape[0] < 2:
                 raise ValueError(
-                    f"StandardNormalizer(unit='step') needs steps [M >= 2, C={self.num_channels}] (one-step changes "
+                    f"StandardNormalizer(unit={self.unit!r}) needs steps [M >= 2, C={self.num_channels}] (one-step changes "
                     f"within episodes), got {None if steps is None else list(steps.shape)}"
                 )
             step = steps.to(torch.float64).std(0, correction=0)
-            std = torch.where(step > self.min_std, torch.minimum(std, step), std)
+            unit = torch.where(step > self.min_std, torch.minimum(std, step), std)
+            std = unit if self.unit == "step" else (std * unit).sqrt()
         self.constant.copy_((d == d[:1]).all(0))
         self.std.copy_(std.clamp_min(self.min_std))
         self.fitted.fill_(True)
@@ -254,16 +262,17 @@ class StandardNormalizer(nn.Module):
 
 
 #: the normalisers a ``DiffusionConfig`` can name
-NORMALIZERS = ("cdf", "standard", "step")
+NORMALIZERS = ("cdf", "standard", "step", "step_sqrt")
 
 
 def make_normalizer(kind: str, num_channels: int, num_knots: int = 1024) -> nn.Module:
     """The normaliser named ``kind`` (``"cdf"``: the paper's; ``"standard"``: affine z-score;
-    ``"step"``: affine, each channel in the smaller of its std and its one-step change's)."""
+    ``"step"``: affine, each channel in the smaller of its std and its one-step change's;
+    ``"step_sqrt"``: affine, the geometric mean of the std and the ``"step"`` unit)."""
     if kind == "cdf":
         return CDFNormalizer(num_channels, num_knots)
     if kind == "standard":
         return StandardNormalizer(num_channels)
-    if kind == "step":
-        return StandardNormalizer(num_channels, unit="step")
+    if kind in ("step", "step_sqrt"):
+        return StandardNormalizer(num_channels, unit=kind)
     raise ValueError(f"unknown normalizer {kind!r}; choose one of {list(NORMALIZERS)}")

@@ -51,8 +51,9 @@ class DiffusionConfig:
         normalizer: ``"standard"`` (default: per-channel z-score, which keeps linear links
             between channels linear), ``"step"`` (affine as well, each channel in the smaller of
             its std and the std of its one-step change: channels that move little per step, such
-            as a root's height and pitch, are magnified) or ``"cdf"`` (the paper's CDF + logit
-            normaliser).
+            as a root's height and pitch, are magnified), ``"step_sqrt"`` (that magnification
+            capped at its square root: the geometric mean of the std and the ``"step"`` unit) or
+            ``"cdf"`` (the paper's CDF + logit normaliser).
         state_differences: generate each window's first state and its one-step state differences
             ``(z_t - z_{t-1}) / sd`` instead of the states (normalised units;
             :mod:`torchrl_coda.data.state_differences`); the physics ``s_{t+1} - s_t`` is then

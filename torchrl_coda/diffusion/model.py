@@ -168,11 +168,11 @@ class TrajectoryDiffusion(torch.nn.Module):
     # ------------------------------------------------------------------ data
     def _normaliser_steps(self, flat: torch.Tensor, starts: torch.Tensor, h: int) -> dict:
         """``{"steps": [M, C]}``, every one-step change inside a window, for a normaliser whose unit is
-        the step (``normalizer="step"``); ``{}`` for the others."""
-        if self.config.normalizer != "step":
+        the step (``normalizer="step"`` or ``"step_sqrt"``); ``{}`` for the others."""
+        if self.config.normalizer not in ("step", "step_sqrt"):
             return {}
         if h < 2:
-            raise ValueError("DiffusionConfig(normalizer='step') needs windows of horizon >= 2 (a one-step change)")
+            raise ValueError(f"DiffusionConfig(normalizer={self.config.normalizer!r}) needs windows of horizon >= 2 (a one-step change)")
         rows = torch.unique((starts.to(flat.device)[:, None] + torch.arange(h - 1, device=flat.device)).reshape(-1))
         return {"steps": flat[rows + 1] - flat[rows]}
 

@@ -84,7 +84,8 @@ class MaMuJoCoTrainConfig:
             construction); ``"channels"``: generate observations as channels of their own (the paper's).
         diffusion_normalizer: ``"standard"`` (``DiffusionConfig``'s default: per-channel z-score, the
             ablation's choice), ``"step"`` (each channel in the smaller of its std and its one-step
-            change's) or ``"cdf"`` (the paper's CDF + logit normaliser).
+            change's), ``"step_sqrt"`` (the geometric mean of the std and that) or ``"cdf"`` (the
+            paper's CDF + logit normaliser).
         diffusion_held_out_episodes: episodes of the vault left out of the fit (evenly spread): the
             validation loss, the realism reference's held-out windows and its novelty floor.
         diffusion_realism_every: fit steps between validation loss + realism report (``0``: off).
