@@ -55,3 +55,25 @@ def test_short_context_is_a_window_from_a_zero_state():
     assert not torch.allclose(nomem["agent", "action"][2:], carried["agent", "action"][2:])
     with pytest.raises(ValueError, match="context"):
         ContextLimitedPolicy(actor, 0)
+
+
+def test_handoff_policy_switches_actors_at_its_step():
+    from torchrl_coda.train.mamujoco.stalls import HandoffPolicy
+
+    actor = _actor()
+    torch.manual_seed(1)
+    lead = GRUActor(GRUActorConfig(2, 12, 3)).eval()
+    _, own = _rollout(actor, primer_of=actor)
+    _, led = _rollout(lead, primer_of=lead)
+    _, h0 = _rollout(HandoffPolicy(lead, actor, 0))  # no handoff: the actor as the run evaluates it
+    torch.testing.assert_close(h0["agent", "action"], own["agent", "action"], rtol=1e-5, atol=1e-5)
+    _, h_all = _rollout(HandoffPolicy(lead, actor, STEPS))  # the lead throughout
+    torch.testing.assert_close(h_all["agent", "action"], led["agent", "action"], rtol=1e-5, atol=1e-5)
+    k = 4
+    _, ro = _rollout(HandoffPolicy(lead, actor, k))
+    torch.testing.assert_close(ro["agent", "action"][:k], led["agent", "action"][:k], rtol=1e-5, atol=1e-5)
+    # after the handoff the actor acts with the hidden state of having watched every step from the start
+    expected, _ = actor.forward_sequence(ro["agent", "observation"])
+    torch.testing.assert_close(ro["agent", "action"][k:], expected[k:], rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="steps"):
+        HandoffPolicy(lead, actor, -1)
