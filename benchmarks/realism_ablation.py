@@ -60,6 +60,9 @@ VARIANTS: dict[str, dict] = {
     # spread between windows is set), and sampled with churn below sigma 5
     "std_w64_pmean_step": {**_STD, "loss": {"P_mean": -0.5}, "normalizer": "step", "sigma_data": 1.0},
     "std_w64_pmean_step_smax5": {"reuse": "std_w64_pmean_step", "sampler": {"S_max": 5.0}},
+    # the step unit with a wider training-noise distribution (P_std 1.6): at x7.1 the pitch's spread between
+    # windows is set near sigma = 7, which log sigma ~ N(-1.2, 1.2) reaches 0.4 % of the time and N(-1.2, 1.6) 3 %
+    "std_w64_step_pstd16": {**_STD, "loss": {"P_std": 1.6}, "normalizer": "step", "sigma_data": 1.0},
     # the step unit's magnification capped at its square root (pitch x2.7 instead of x7.1 on Replay)
     "std_w64_step_sqrt": {**_STD, "normalizer": "step_sqrt", "sigma_data": 1.0},
     # default_w64's recipe (8000 steps, cosine, P_mean -0.5, churn below sigma 5) with the step unit, fitted here
@@ -115,9 +118,11 @@ CHANGES = {
                     "(sigma_data 1; fitted on an AVX2-only EPYC beside three other jobs: its seconds are not comparable)",
     "std_w64_pmean_step": "std_w64_pmean + the step unit (sigma_data 1; fitted as std_w64_step)",
     "std_w64_pmean_step_smax5": "std_w64_pmean_step, churn below sigma 5",
+    "std_w64_step_pstd16": "std_w64_step + P_std 1.6 (a wider training-noise distribution; fitted as std_w64_step)",
     "std_w64_step_sqrt": "obs_derived_w64_standard + each channel in the geometric mean of its std and the step unit "
                          "(sigma_data 1; fitted as std_w64_step)",
-    "default_w64_step": "default_w64's recipe + the step unit (sigma_data 1; fitted by this script, as std_w64_step)",
+    "default_w64_step": "default_w64's recipe + the step unit (sigma_data 1; fitted by this script in several sittings "
+                        "beside other jobs: its seconds count the last 5000 steps only)",
     "std_w96_attn": "std_w96 + 4-head self-attention over time after the middle block (fitted in three sittings beside other jobs: its seconds count the last 2000 steps only)",
     "std_w64_8k": "obs_derived_w64_standard + 8000 steps",
     "std_w64_8k_ode": "std_w64_8k sampled without churn",
