@@ -10,7 +10,9 @@
 * :mod:`~torchrl_coda.train.mamujoco.summary`, :mod:`~torchrl_coda.train.mamujoco.summary_tables`,
   :mod:`~torchrl_coda.train.mamujoco.summary_plots`, :mod:`~torchrl_coda.train.mamujoco.paired`: the
   comparison's numbers, Markdown and figures;
-* :mod:`~torchrl_coda.train.mamujoco.diagnostics`: the evaluation with a limited GRU context.
+* :mod:`~torchrl_coda.train.mamujoco.diagnostics`: the evaluation with a limited GRU context;
+* :mod:`~torchrl_coda.train.mamujoco.stalls`: what a failed episode is (a closed-loop fixed point?),
+  how far its states lie from the data, and a handoff between two actors.
 
 Only the run (and what it imports) is loaded here; import the sweep and summary modules by name.
 """
