@@ -70,28 +70,17 @@ def load_final_actor(run: Path) -> tuple[GRUActor, MaMuJoCoTrainConfig, dict]:
     return actor.eval(), cfg, state
 
 
-@torch.no_grad()
-def play(actor: GRUActor, cfg: MaMuJoCoTrainConfig, episodes: int) -> list[dict]:
-    """The run's evaluation episodes: each one's return, states ``[T, S]`` and joint actions ``[T, N, A]``."""
+def play(policy, cfg: MaMuJoCoTrainConfig, episodes: int, primer_of: GRUActor | None = None) -> list[dict]:
+    """The run's evaluation episodes under ``policy``: each one's return, states ``[T, S]`` and joint actions
+    ``[T, N, A]``. ``primer_of``: the GRU actor whose hidden state the env carries (the run's own evaluation)."""
     env = make_env(cfg, seed=cfg.eval_seed)
-    env.append_transform(actor.make_tensordict_primer())
-    out = []
+    if primer_of is not None:
+        env.append_transform(primer_of.make_tensordict_primer())
     with set_exploration_type(ExplorationType.DETERMINISTIC), set_recurrent_mode(False):
-        for _ in range(episodes):
-            ro = env.rollout(10_000, actor, break_when_any_done=True)
-            out.append({"return": float(ro["next", "agent", "reward"][..., 0, 0].sum()),
-                        "states": ro["state"].double(), "actions": ro["agent", "action"].double()})
+        returns, rollouts = rollout_returns(env, policy, episodes)
     env.close()
-    return out
-
-
-def play_handoff(lead: GRUActor, actor: GRUActor, cfg: MaMuJoCoTrainConfig, episodes: int, steps: int) -> list[dict]:
-    """The same episodes with ``lead`` acting for the first ``steps`` steps and ``actor`` afterwards."""
-    env = make_env(cfg, seed=cfg.eval_seed)
-    with set_exploration_type(ExplorationType.DETERMINISTIC), set_recurrent_mode(False):
-        returns, rollouts = rollout_returns(env, HandoffPolicy(lead, actor, steps), episodes)
-    env.close()
-    return [{"return": r, "states": ro["state"].double()} for r, ro in zip(returns, rollouts)]
+    return [{"return": r, "states": ro["state"].double(), "actions": ro["agent", "action"].double()}
+            for r, ro in zip(returns, rollouts)]
 
 
 def _block_max(motion: torch.Tensor) -> list[float]:
@@ -117,7 +106,7 @@ def anatomy_of_run(run: Path, episodes: int, tol: float, reference_cache: dict, 
     rows, std, ref_return = reference_cache[key]
     pool = (ckpt.get("transform") or {}).get("windows")
     pool_rows = None if pool is None else pool["state"].double().reshape(-1, rows.shape[-1])
-    played = play(actor, cfg, episodes)
+    played = play(actor, cfg, episodes, primer_of=actor)
     line = FAILED_FRACTION * ref_return if ref_return else None
     eps, fixed, scale_states = [], [], []
     start_states = torch.cat([e["states"][:START_STEPS] for e in played])
@@ -143,12 +132,9 @@ def anatomy_of_run(run: Path, episodes: int, tol: float, reference_cache: dict, 
     d_start_data = nearest_row_distance(start_states, rows, std)
     d_start_pool = nearest_row_distance(start_states, pool_rows, std) if pool_rows is not None else None
     d_scale_pool = nearest_row_distance(scale_t, pool_rows, std) if pool_rows is not None else None
-    i = 0
-    for entry in eps:
-        if entry["static"]:
-            entry["nearest_data_row_std"] = float(d_fixed_data[i])
-            entry["nearest_pool_row_std"] = None if d_fixed_pool is None else float(d_fixed_pool[i])
-            i += 1
+    for i, entry in enumerate(e for e in eps if e["static"]):  # the static episodes, in the order of `fixed`
+        entry["nearest_data_row_std"] = float(d_fixed_data[i])
+        entry["nearest_pool_row_std"] = None if d_fixed_pool is None else float(d_fixed_pool[i])
     distinct = []  # fixed points up to 10 tol: one pose per cluster
     for s in fixed:
         if not any(float((s - d).abs().max()) <= 10 * tol for d in distinct):
@@ -158,7 +144,7 @@ def anatomy_of_run(run: Path, episodes: int, tol: float, reference_cache: dict, 
     lead_run = None if handoff_arm is None else run.parent.parent / handoff_arm / run.name  # same seed, lead arm
     if lead_run is not None and lead_run.resolve() != run.resolve():  # a run of the lead arm itself: no handoff
         lead, _, _ = load_final_actor(lead_run)
-        led = play_handoff(lead, actor, cfg, episodes, handoff_steps)
+        led = play(HandoffPolicy(lead, actor, handoff_steps), cfg, episodes)
         handoff = {"lead": str(lead_run), "steps": handoff_steps, "returns": [e["return"] for e in led],
                    "failed": sum(line is not None and e["return"] < line for e in led),
                    "static": sum(episode_anatomy(e["states"], tol=tol)["static"] for e in led)}

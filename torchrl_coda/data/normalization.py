@@ -263,6 +263,8 @@ class StandardNormalizer(nn.Module):
 
 #: the normalisers a ``DiffusionConfig`` can name
 NORMALIZERS = ("cdf", "standard", "step", "step_sqrt")
+#: those whose fit needs the data's one-step changes (``fit(data, steps=...)``)
+STEP_NORMALIZERS = ("step", "step_sqrt")
 
 
 def make_normalizer(kind: str, num_channels: int, num_knots: int = 1024) -> nn.Module:
@@ -273,6 +275,6 @@ def make_normalizer(kind: str, num_channels: int, num_knots: int = 1024) -> nn.M
         return CDFNormalizer(num_channels, num_knots)
     if kind == "standard":
         return StandardNormalizer(num_channels)
-    if kind in ("step", "step_sqrt"):
+    if kind in STEP_NORMALIZERS:
         return StandardNormalizer(num_channels, unit=kind)
     raise ValueError(f"unknown normalizer {kind!r}; choose one of {list(NORMALIZERS)}")

@@ -21,7 +21,7 @@ import torch
 from tensordict import TensorDict
 
 from torchrl_coda.data.keys import TransitionKeys
-from torchrl_coda.data.normalization import make_normalizer
+from torchrl_coda.data.normalization import STEP_NORMALIZERS, make_normalizer
 from torchrl_coda.data.state_differences import StateDifferences, WindowCodec
 from torchrl_coda.data.trajectories import TrajectoryLayout, gather_windows
 from torchrl_coda.diffusion.config import DiffusionConfig, as_written_now
@@ -169,7 +169,7 @@ class TrajectoryDiffusion(torch.nn.Module):
     def _normaliser_steps(self, flat: torch.Tensor, starts: torch.Tensor, h: int) -> dict:
         """``{"steps": [M, C]}``, every one-step change inside a window, for a normaliser whose unit is
         the step (``normalizer="step"`` or ``"step_sqrt"``); ``{}`` for the others."""
-        if self.config.normalizer not in ("step", "step_sqrt"):
+        if self.config.normalizer not in STEP_NORMALIZERS:
             return {}
         if h < 2:
             raise ValueError(f"DiffusionConfig(normalizer={self.config.normalizer!r}) needs windows of horizon >= 2 (a one-step change)")
