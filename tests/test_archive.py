@@ -140,3 +140,36 @@ def test_the_example_saves_and_restores(finished, tmp_path):
     finally:
         shutil.rmtree(root, ignore_errors=True)
         shutil.move(away, root)
+
+
+def test_a_rerun_elsewhere_reproduces_the_run_and_the_check_says_so(finished, tmp_path):
+    """benchmarks/rerun_reproducibility.py: the same config (with diffusion, so a refitted model too) run
+    again in another run root gives the same episodes, and a changed episode is named."""
+    tmp, _, diffusion = finished
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    summary = subprocess.run([sys.executable, str(ROOT / "examples" / "mamujoco_summary.py"), "--out-dir", diffusion.out_dir,
+                              "--results", str(tmp_path / "results")], capture_output=True, text=True, env=env,
+                             timeout=timeout(300))
+    assert summary.returncode == 0, summary.stderr
+    again = type(diffusion)(**{**diffusion.__dict__, "out_dir": str(tmp_path / "again")})
+    train_mamujoco(again, progress=False)
+    out = tmp_path / "rerun.json"
+    script = str(ROOT / "benchmarks" / "rerun_reproducibility.py")
+
+    def check(previous):
+        proc = subprocess.run([sys.executable, script, "--previous", str(previous), "--out-dir", again.out_dir,
+                               "--out", str(out)], capture_output=True, text=True, env=env, timeout=timeout(120))
+        assert proc.returncode == 0, proc.stderr
+        return json.loads(out.read_text())
+
+    r = check(tmp_path / "results" / "summary.json")
+    assert r["compared"] == 1 and r["identical"] == 1  # only the diffusion arm was re-run
+    row = r["runs"][0]
+    assert row["run"] == "2halfcheetah/Tiny/maddpg_bc-diffusion/seed0" and row["max_abs_episode_difference"] == 0.0
+    previous = json.loads((tmp_path / "results" / "summary.json").read_text())
+    for run in previous["runs"]:
+        run["final_returns"][1] += 2.5
+    (tmp_path / "changed.json").write_text(json.dumps(previous))
+    r = check(tmp_path / "changed.json")
+    assert r["identical"] == 0 and r["runs"][0]["max_abs_episode_difference"] == pytest.approx(2.5)
+    assert r["runs"][0]["mean_difference"] == pytest.approx(-2.5 / 2)
