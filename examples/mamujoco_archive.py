@@ -1,7 +1,7 @@
 """Keep a grid's finished runs in the repository, and put them back on a new machine.
 
-    python examples/mamujoco_archive.py save --out-dir runs/grid --archive results/grid/runs      # after each part
-    python examples/mamujoco_archive.py restore --archive results/grid/runs --out-dir runs/grid   # before the next
+    python examples/mamujoco_archive.py save --out-dir runs/grid --archive results/grid/finished_runs      # after each part
+    python examples/mamujoco_archive.py restore --archive results/grid/finished_runs --out-dir runs/grid   # before the next
 
 Run folders live on one machine; a grid of tens of core-hours runs in parts, often on several. ``save``
 copies every finished run's ``summary.json`` (all the sweep and the summary read of a run) into an
@@ -21,7 +21,7 @@ from pathlib import Path
 
 from torchrl_coda.checkpoint import atomic_write_json
 from torchrl_coda.cli import ArgumentParser, user_errors
-from torchrl_coda.train.mamujoco.archive import diffusion_fits, restore_runs, save_runs
+from torchrl_coda.train.mamujoco.archive import DEFAULT_ARCHIVE, diffusion_fits, restore_runs, save_runs
 
 
 def main(argv=None) -> dict:
@@ -29,7 +29,7 @@ def main(argv=None) -> dict:
     p.add_argument("command", choices=("save", "restore"),
                    help="save: run root -> archive; restore: archive -> run root (required)")
     p.add_argument("--out-dir", default="runs/grid", help="the sweep's run root (default: %(default)s)")
-    p.add_argument("--archive", default="results/grid/runs",
+    p.add_argument("--archive", default=DEFAULT_ARCHIVE,
                    help="the committed folder of finished run summaries (default: %(default)s)")
     p.add_argument("--json", default=None,
                    help="where the counts go (default: <archive>/last_<command>.json)")

@@ -20,7 +20,7 @@ pytest.importorskip("tensorstore")
 
 from helpers import timeout, tiny_mamujoco_vault, tiny_train_config  # noqa: E402
 from torchrl_coda.train.mamujoco import run_dir, train_mamujoco  # noqa: E402
-from torchrl_coda.train.mamujoco.archive import INDEX, diffusion_fits, restore_runs, save_runs  # noqa: E402
+from torchrl_coda.train.mamujoco.archive import DEFAULT_ARCHIVE, INDEX, diffusion_fits, restore_runs, save_runs  # noqa: E402
 from torchrl_coda.train.mamujoco.summary import collect_runs  # noqa: E402
 from torchrl_coda.train.mamujoco.sweep import run_status  # noqa: E402
 
@@ -173,3 +173,13 @@ def test_a_rerun_elsewhere_reproduces_the_run_and_the_check_says_so(finished, tm
     r = check(tmp_path / "changed.json")
     assert r["identical"] == 0 and r["runs"][0]["max_abs_episode_difference"] == pytest.approx(2.5)
     assert r["runs"][0]["mean_difference"] == pytest.approx(-2.5 / 2)
+
+
+def test_the_default_archive_is_not_git_ignored():
+    """The archive is committed: a path under it must not match .gitignore (``runs/`` matches any folder
+    of that name)."""
+    probe = f"{DEFAULT_ARCHIVE}/2halfcheetah/Replay/maddpg_bc-none/seed0/summary.json"
+    proc = subprocess.run(["git", "check-ignore", "-q", probe], cwd=ROOT, capture_output=True)
+    if proc.returncode == 128:
+        pytest.skip("not a git checkout")
+    assert proc.returncode == 1, f"{probe} is git-ignored"

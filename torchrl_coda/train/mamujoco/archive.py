@@ -27,8 +27,9 @@ import json
 import os
 from pathlib import Path
 
-__all__ = ["save_runs", "restore_runs", "diffusion_fits", "INDEX"]
+__all__ = ["save_runs", "restore_runs", "diffusion_fits", "INDEX", "DEFAULT_ARCHIVE"]
 
+DEFAULT_ARCHIVE = "results/grid/finished_runs"  # committed: a folder named runs/ would be git-ignored
 INDEX = "index.json"  # relative path -> the time the run ended (its summary's modification time)
 _PATTERN = "**/seed*/summary.json"
 
