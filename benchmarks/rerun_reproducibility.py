@@ -11,13 +11,15 @@ commit, whether the final returns are identical episode by episode, the largest 
 of an episode's return, and the difference of the means. Runs on a CPU with one thread are meant to
 be deterministic (seeded data order, networks, environments and evaluation episodes); a rerun that
 differs says the grid's runs are tied to the machine that ran them (another CPU's floating point, or
-a refitted diffusion model that did not reproduce the earlier one). Writes JSON, prints a table.
+a refitted diffusion model that did not reproduce the earlier one). Writes JSON (with this machine's CPU model and
+SIMD extensions), prints a table.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import platform
 import sys
 from pathlib import Path
 
@@ -27,6 +29,23 @@ sys.path.insert(0, str(ROOT))
 from torchrl_coda.checkpoint import atomic_write_json  # noqa: E402
 from torchrl_coda.cli import ArgumentParser, user_errors  # noqa: E402
 from torchrl_coda.train.mamujoco.summary import collect_runs  # noqa: E402
+
+
+def machine() -> dict:
+    """The CPU the reruns ran on (its model name and its SIMD extensions), for the record."""
+    info = {"model_name": platform.processor() or None, "simd": []}
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return info
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() == "model name":
+            info["model_name"] = value.strip()
+        elif key.strip() == "flags":
+            info["simd"] = sorted(f for f in value.split() if f.startswith(("avx", "amx", "fma")))
+            break
+    return info
 
 
 def run_key(path: str) -> str:
@@ -71,7 +90,7 @@ def main(argv=None) -> dict:
     rows = compare(previous, collect_runs(args.out_dir))
     if not rows:
         p.error(f"no finished run under {args.out_dir!r} is in {args.previous}")
-    result = {"previous": args.previous, "out_dir": args.out_dir, "runs": rows,
+    result = {"previous": args.previous, "out_dir": args.out_dir, "machine": machine(), "runs": rows,
               "identical": sum(r["identical"] for r in rows), "compared": len(rows)}
     atomic_write_json(args.out, result)
     print("| run | identical | max |Δ| of an episode | mean then | mean now |")

@@ -143,16 +143,19 @@ def test_the_example_saves_and_restores(finished, tmp_path):
 
 
 def test_a_rerun_elsewhere_reproduces_the_run_and_the_check_says_so(finished, tmp_path):
-    """benchmarks/rerun_reproducibility.py: the same config (with diffusion, so a refitted model too) run
-    again in another run root gives the same episodes, and a changed episode is named."""
-    tmp, _, diffusion = finished
+    """benchmarks/rerun_reproducibility.py: a CODA run with the adaptive λ (its diffusion model fitted
+    anew) run again in another run root on the same machine gives the same episodes, and a changed
+    episode is named."""
+    tmp, none, _ = finished
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    summary = subprocess.run([sys.executable, str(ROOT / "examples" / "mamujoco_summary.py"), "--out-dir", diffusion.out_dir,
+    first = tiny_train_config(none.vault, tmp_path / "first", method="coda", guidance_scale="auto-knee", updates=9)
+    again = tiny_train_config(none.vault, tmp_path / "again", method="coda", guidance_scale="auto-knee", updates=9)
+    runs = [train_mamujoco(cfg, progress=False) for cfg in (first, again)]
+    assert all(r["diffusion"]["fitted_now"] for r in runs) and len(runs[0]["refreshes"]) == 3
+    summary = subprocess.run([sys.executable, str(ROOT / "examples" / "mamujoco_summary.py"), "--out-dir", first.out_dir,
                               "--results", str(tmp_path / "results")], capture_output=True, text=True, env=env,
                              timeout=timeout(300))
     assert summary.returncode == 0, summary.stderr
-    again = type(diffusion)(**{**diffusion.__dict__, "out_dir": str(tmp_path / "again")})
-    train_mamujoco(again, progress=False)
     out = tmp_path / "rerun.json"
     script = str(ROOT / "benchmarks" / "rerun_reproducibility.py")
 
@@ -163,9 +166,10 @@ def test_a_rerun_elsewhere_reproduces_the_run_and_the_check_says_so(finished, tm
         return json.loads(out.read_text())
 
     r = check(tmp_path / "results" / "summary.json")
-    assert r["compared"] == 1 and r["identical"] == 1  # only the diffusion arm was re-run
+    assert r["compared"] == 1 and r["identical"] == 1 and "model_name" in r["machine"]
     row = r["runs"][0]
-    assert row["run"] == "2halfcheetah/Tiny/maddpg_bc-diffusion/seed0" and row["max_abs_episode_difference"] == 0.0
+    assert row["run"] == "2halfcheetah/Tiny/maddpg_bc-coda-auto-knee/seed0" and row["max_abs_episode_difference"] == 0.0
+    assert runs[0]["diffusion"]["fit_history"] == runs[1]["diffusion"]["fit_history"]  # the refit is the same fit
     previous = json.loads((tmp_path / "results" / "summary.json").read_text())
     for run in previous["runs"]:
         run["final_returns"][1] += 2.5
