@@ -27,6 +27,8 @@ import json
 import os
 from pathlib import Path
 
+from torchrl_coda.checkpoint import atomic_write_text
+
 __all__ = ["save_runs", "restore_runs", "diffusion_fits", "INDEX", "DEFAULT_ARCHIVE"]
 
 DEFAULT_ARCHIVE = "results/grid/finished_runs"  # committed: a folder named runs/ would be git-ignored
@@ -76,11 +78,11 @@ def save_runs(root: str | Path, archive: str | Path) -> dict:
             unchanged.append(rel)
             continue
         dest.parent.mkdir(parents=True, exist_ok=True)
-        dest.write_text(json.dumps(summary, separators=(",", ":")))
+        atomic_write_text(dest, json.dumps(summary, separators=(",", ":")))
         index[rel] = path.stat().st_mtime
         saved.append(rel)
     if saved:
-        (archive / INDEX).write_text(json.dumps(dict(sorted(index.items())), indent=0) + "\n")
+        atomic_write_text(archive / INDEX, json.dumps(dict(sorted(index.items())), indent=0) + "\n")
     return {"saved": saved, "unchanged": unchanged}
 
 
@@ -120,7 +122,7 @@ def restore_runs(archive: str | Path, root: str | Path) -> dict:
             present.append(rel)
             continue
         dest.parent.mkdir(parents=True, exist_ok=True)
-        dest.write_text(path.read_text())
+        atomic_write_text(dest, path.read_text())
         if rel in index:
             os.utime(dest, (index[rel], index[rel]))
         restored.append(rel)
