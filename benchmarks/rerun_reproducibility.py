@@ -19,13 +19,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "benchmarks"))
 
+from realism_ablation import _cpu_name  # noqa: E402  (the other benchmarks' helpers)
 from torchrl_coda.checkpoint import atomic_write_json  # noqa: E402
 from torchrl_coda.cli import ArgumentParser, user_errors  # noqa: E402
 from torchrl_coda.train.mamujoco.summary import collect_runs  # noqa: E402
@@ -33,19 +34,13 @@ from torchrl_coda.train.mamujoco.summary import collect_runs  # noqa: E402
 
 def machine() -> dict:
     """The CPU the reruns ran on (its model name and its SIMD extensions), for the record."""
-    info = {"model_name": platform.processor() or None, "simd": []}
+    simd = []
     try:
-        text = Path("/proc/cpuinfo").read_text()
+        flags = next((line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags")), "")
+        simd = sorted(f for f in flags.partition(":")[2].split() if f.startswith(("avx", "amx", "fma")))
     except OSError:
-        return info
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        if key.strip() == "model name":
-            info["model_name"] = value.strip()
-        elif key.strip() == "flags":
-            info["simd"] = sorted(f for f in value.split() if f.startswith(("avx", "amx", "fma")))
-            break
-    return info
+        pass
+    return {"model_name": _cpu_name(), "simd": simd}
 
 
 def run_key(path: str) -> str:
