@@ -166,7 +166,8 @@ def test_summary_command_writes_the_page(runs, tmp_path):
 
 def _group(dataset, mean_return, arms, paired=()):
     return {"dataset": dataset, "dataset_mean_return": mean_return, "paired": list(paired),
-            "methods": {a: {"mean": m, "se": se, "final_returns": finals, "label": arm_label(a),
+            "methods": {a: {"mean": m, "se": se, "final_returns": finals, "seeds": list(range(len(finals))),
+                            "label": arm_label(a),
                             "diagnostics": {"failed_episode_fraction": 0.1}} for a, (m, se, finals) in arms.items()}}
 
 
@@ -207,6 +208,22 @@ def test_targets_are_measured_and_judged(runs):
     assert rows[0]["verdict"] == "not shown" and rows[0]["measured"] == "not run"  # no Replay primary pair
     ant["methods"]["maddpg_bc-none"].update(mean=900.0)
     assert next(r for r in targets({"4ant/Replay": ant}) if r["target"].startswith("4Ant"))["verdict"] == "not met"
+
+
+def test_adaptive_target_compares_matched_seeds_not_arm_means():
+    from torchrl_coda.train.mamujoco.targets import targets
+
+    # the adaptive arm's mean over 4 seeds (1150) is above λ = 0.6's over 2 (1100), but on the two
+    # seeds both ran it is 50 lower on each: the target is not met
+    replay = _group("Replay", 1000.0, {"maddpg_bc-coda-auto": (1150.0, 50.0, [1050.0, 1050.0, 1250.0, 1250.0]),
+                                       "maddpg_bc-coda-0.6": (1100.0, 0.0, [1100.0, 1100.0])})
+    row = next(r for r in targets({"2halfcheetah/Replay": replay}) if r["target"].startswith("adaptive"))
+    assert row["verdict"] == "not met" and row["measured"].startswith("-5.0 %") and "n = 2 seeds" in row["measured"]
+    assert "arm means 1150.0 (4 seeds) and 1100.0 (2)" in row["detail"]
+    # no seed in common: nothing to judge
+    replay["methods"]["maddpg_bc-coda-0.6"]["seeds"] = [7, 8]
+    row = next(r for r in targets({"2halfcheetah/Replay": replay}) if r["target"].startswith("adaptive"))
+    assert row["verdict"] == "not shown" and row["measured"] == "no seed in common"
 
 
 def test_summary_command_rewrites_the_marked_sections(runs, tmp_path):

@@ -13,7 +13,8 @@ The targets (docs/results.md, "The next comparison"):
 2. **non-inferiority of synthetic data**: on every vault, the lower bound of + unconditional − MADDPG+BC
    is at least ``NON_INFERIORITY_MARGIN`` (−5 %) of the dataset's mean return.
 3. **the adaptive λ**: its mean is at least CODA λ = 0.6's on every vault, and on Medium within
-   ``NEAR_BEST`` (2 %) of the dataset mean of the best fixed λ's mean.
+   ``NEAR_BEST`` (2 %) of the dataset mean of the best fixed λ's mean; both over matched seeds (the mean
+   of the paired differences), like the other targets.
 4. **4Ant go/no-go**: MADDPG+BC on 4Ant Replay averages above ``FOUR_ANT_STANDING_RETURN`` (what the
    untrained actors earn by standing still).
 """
@@ -26,7 +27,7 @@ from collections.abc import Sequence
 from torchrl_coda.train.mamujoco.config import is_adaptive
 from torchrl_coda.train.mamujoco.paired import t_quantile
 from torchrl_coda.train.mamujoco.paper import direction, paper_difference
-from torchrl_coda.train.mamujoco.summary import PAIRS, arm_label, datasets_of, pair_of
+from torchrl_coda.train.mamujoco.summary import PAIRS, arm_label, datasets_of, pair_of, paired_differences
 
 __all__ = ["PRIMARY", "NON_INFERIORITY_MARGIN", "NEAR_BEST", "FOUR_ANT_STANDING_RETURN", "targets",
            "targets_table", "headline", "percent", "fixed_lambdas", "ADAPTIVE_ARMS"]
@@ -105,7 +106,16 @@ def fixed_lambdas(methods: dict) -> dict[float, dict]:
     return out
 
 
+def _matched(methods: dict, a: str, b: str, ref: float | None) -> dict | None:
+    """``a − b`` over the seeds both arms ran (:func:`paired_differences`), or ``None`` without any."""
+    p = paired_differences(methods, ref, pairs=[(a, b)])
+    return p[0] if p and p[0]["n"] else None
+
+
 def _adaptive(summary: dict) -> list[dict]:
+    """Each adaptive arm against CODA λ = 0.6, and on Medium against the best fixed λ: judged on the mean
+    of the paired differences over the seeds both arms ran, as every target is, not on the arms' means
+    over seed sets that may differ."""
     rows = []
     for group in datasets_of(summary):
         e = summary[group]
@@ -113,19 +123,33 @@ def _adaptive(summary: dict) -> list[dict]:
         for arm in ADAPTIVE_ARMS:  # each rule's arm that ran (the grid runs the frozen one)
             if arm not in methods:
                 continue
-            auto, name = methods[arm], arm_label(arm).removeprefix("+ CODA ")
+            name = arm_label(arm).removeprefix("+ CODA ")
             if PAPER_LAMBDA in methods:
-                gap = auto["mean"] - methods[PAPER_LAMBDA]["mean"]
-                rows.append({"target": f"adaptive {name}: mean ≥ {arm_label(PAPER_LAMBDA)}'s", "group": group,
-                             "measured": f"{auto['mean']:.1f} vs {methods[PAPER_LAMBDA]['mean']:.1f} ({percent(gap / ref if ref else None)})",
-                             "verdict": "met" if gap >= 0 else "not met", "detail": ""})
+                row = {"target": f"adaptive {name}: mean ≥ {arm_label(PAPER_LAMBDA)}'s", "group": group}
+                p = _matched(methods, arm, PAPER_LAMBDA, ref)
+                if p is None:
+                    rows.append({**row, "measured": "no seed in common", "verdict": "not shown", "detail": ""})
+                else:
+                    rows.append({**row, "measured": _measured(p) if ref else f"{p['mean']:+.1f}, n = {p['n']} seeds",
+                                 "verdict": "met" if p["mean"] >= 0 else "not met",
+                                 "detail": f"over matched seeds; arm means {methods[arm]['mean']:.1f} "
+                                           f"({len(methods[arm]['final_returns'])} seeds) and "
+                                           f"{methods[PAPER_LAMBDA]['mean']:.1f} "
+                                           f"({len(methods[PAPER_LAMBDA]['final_returns'])})"})
             fixed = fixed_lambdas(methods)
             if e.get("dataset") == "Medium" and fixed and ref:
                 best = max(fixed, key=lambda lam: fixed[lam]["mean"])
-                gap = (auto["mean"] - fixed[best]["mean"]) / ref
-                rows.append({"target": f"adaptive {name}: within {100 * NEAR_BEST:.0f} % of the best fixed λ", "group": group,
-                             "measured": f"{percent(gap)} against λ = {best:g} (of {', '.join(f'{x:g}' for x in sorted(fixed))})",
-                             "verdict": "met" if gap >= -NEAR_BEST else "not met", "detail": ""})
+                p = _matched(methods, arm, next(a for a, g in methods.items() if g is fixed[best]), ref)
+                row = {"target": f"adaptive {name}: within {100 * NEAR_BEST:.0f} % of the best fixed λ", "group": group}
+                if p is None:
+                    rows.append({**row, "measured": f"no seed in common with λ = {best:g}", "verdict": "not shown",
+                                 "detail": ""})
+                    continue
+                gap = p["fraction_of_dataset_mean"]["mean"]
+                rows.append({**row, "measured": f"{percent(gap)} against λ = {best:g} "
+                                                f"(of {', '.join(f'{x:g}' for x in sorted(fixed))}), n = {p['n']} seeds",
+                             "verdict": "met" if gap >= -NEAR_BEST else "not met",
+                             "detail": "over matched seeds; the best λ by its arm's mean"})
     return rows
 
 
