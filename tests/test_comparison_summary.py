@@ -220,10 +220,10 @@ def test_adaptive_target_compares_matched_seeds_not_arm_means():
     row = next(r for r in targets({"2halfcheetah/Replay": replay}) if r["target"].startswith("adaptive"))
     assert row["verdict"] == "not met" and row["measured"].startswith("-5.0 %") and "n = 2 seeds" in row["measured"]
     assert "arm means 1150.0 (4 seeds) and 1100.0 (2)" in row["detail"]
-    # no seed in common: nothing to judge
-    replay["methods"]["maddpg_bc-coda-0.6"]["seeds"] = [7, 8]
+    # one seed in common: too few to judge, as for every target
+    replay["methods"]["maddpg_bc-coda-0.6"]["seeds"] = [0, 8]
     row = next(r for r in targets({"2halfcheetah/Replay": replay}) if r["target"].startswith("adaptive"))
-    assert row["verdict"] == "not shown" and row["measured"] == "no seed in common"
+    assert row["verdict"] == "not shown" and row["detail"] == "fewer than 2 matched seeds"
 
 
 def test_summary_command_rewrites_the_marked_sections(runs, tmp_path):

@@ -107,9 +107,9 @@ def fixed_lambdas(methods: dict) -> dict[float, dict]:
 
 
 def _matched(methods: dict, a: str, b: str, ref: float | None) -> dict | None:
-    """``a − b`` over the seeds both arms ran (:func:`paired_differences`), or ``None`` without any."""
+    """``a − b`` over the seeds both arms ran (:func:`paired_differences`), or ``None`` with fewer than 2."""
     p = paired_differences(methods, ref, pairs=[(a, b)])
-    return p[0] if p and p[0]["n"] else None
+    return p[0] if p and p[0]["n"] >= 2 else None
 
 
 def _adaptive(summary: dict) -> list[dict]:
@@ -128,7 +128,7 @@ def _adaptive(summary: dict) -> list[dict]:
                 row = {"target": f"adaptive {name}: mean ≥ {arm_label(PAPER_LAMBDA)}'s", "group": group}
                 p = _matched(methods, arm, PAPER_LAMBDA, ref)
                 if p is None:
-                    rows.append({**row, "measured": "no seed in common", "verdict": "not shown", "detail": ""})
+                    rows.append({**row, "measured": "–", "verdict": "not shown", "detail": "fewer than 2 matched seeds"})
                 else:
                     rows.append({**row, "measured": _measured(p) if ref else f"{p['mean']:+.1f}, n = {p['n']} seeds",
                                  "verdict": "met" if p["mean"] >= 0 else "not met",
@@ -142,8 +142,8 @@ def _adaptive(summary: dict) -> list[dict]:
                 p = _matched(methods, arm, next(a for a, g in methods.items() if g is fixed[best]), ref)
                 row = {"target": f"adaptive {name}: within {100 * NEAR_BEST:.0f} % of the best fixed λ", "group": group}
                 if p is None:
-                    rows.append({**row, "measured": f"no seed in common with λ = {best:g}", "verdict": "not shown",
-                                 "detail": ""})
+                    rows.append({**row, "measured": f"against λ = {best:g}", "verdict": "not shown",
+                                 "detail": "fewer than 2 matched seeds"})
                     continue
                 gap = p["fraction_of_dataset_mean"]["mean"]
                 rows.append({**row, "measured": f"{percent(gap)} against λ = {best:g} "
