@@ -30,7 +30,7 @@ from torchrl_coda.train.mamujoco.paper import direction, paper_difference
 from torchrl_coda.train.mamujoco.summary import PAIRS, arm_label, datasets_of, pair_of, paired_differences
 
 __all__ = ["PRIMARY", "NON_INFERIORITY_MARGIN", "NEAR_BEST", "FOUR_ANT_STANDING_RETURN", "targets",
-           "targets_table", "headline", "percent", "fixed_lambdas", "ADAPTIVE_ARMS"]
+           "targets_table", "headline", "percent", "fixed_lambdas", "fixed_lambda_arms", "ADAPTIVE_ARMS"]
 
 PRIMARY = ("2halfcheetah/Replay", *PAIRS[0])  # the group and the pair (a − b) named in advance
 NON_INFERIORITY_MARGIN = -0.05  # of the dataset's mean return
@@ -96,14 +96,19 @@ def _non_inferiority(summary: dict) -> list[dict]:
     return rows
 
 
-def fixed_lambdas(methods: dict) -> dict[float, dict]:
-    """The MADDPG+BC CODA arms of fixed λ among a group's ``methods``: ``{λ: arm entry}``."""
+def fixed_lambda_arms(methods: dict) -> dict[float, str]:
+    """The MADDPG+BC CODA arms of fixed λ among a group's ``methods``: ``{λ: arm name}``."""
     out = {}
-    for arm, g in methods.items():
+    for arm in methods:
         learner, method, *scale = arm.split("-", 2)
         if learner == "maddpg_bc" and method == "coda" and scale and not is_adaptive(scale[0]):
-            out[float(scale[0])] = g
+            out[float(scale[0])] = arm
     return out
+
+
+def fixed_lambdas(methods: dict) -> dict[float, dict]:
+    """:func:`fixed_lambda_arms` with each arm's entry: ``{λ: arm entry}``."""
+    return {lam: methods[arm] for lam, arm in fixed_lambda_arms(methods).items()}
 
 
 def _matched(methods: dict, a: str, b: str, ref: float | None) -> dict | None:
@@ -136,20 +141,20 @@ def _adaptive(summary: dict) -> list[dict]:
                                            f"({len(methods[arm]['final_returns'])} seeds) and "
                                            f"{methods[PAPER_LAMBDA]['mean']:.1f} "
                                            f"({len(methods[PAPER_LAMBDA]['final_returns'])})"})
-            fixed = fixed_lambdas(methods)
+            fixed = fixed_lambda_arms(methods)
             if e.get("dataset") == "Medium" and fixed and ref:
-                best = max(fixed, key=lambda lam: fixed[lam]["mean"])
-                p = _matched(methods, arm, next(a for a, g in methods.items() if g is fixed[best]), ref)
+                best = max(fixed, key=lambda lam: methods[fixed[lam]]["mean"])
                 row = {"target": f"adaptive {name}: within {100 * NEAR_BEST:.0f} % of the best fixed λ", "group": group}
+                p = _matched(methods, arm, fixed[best], ref)
                 if p is None:
                     rows.append({**row, "measured": f"against λ = {best:g}", "verdict": "not shown",
                                  "detail": "fewer than 2 matched seeds"})
-                    continue
-                gap = p["fraction_of_dataset_mean"]["mean"]
-                rows.append({**row, "measured": f"{percent(gap)} against λ = {best:g} "
-                                                f"(of {', '.join(f'{x:g}' for x in sorted(fixed))}), n = {p['n']} seeds",
-                             "verdict": "met" if gap >= -NEAR_BEST else "not met",
-                             "detail": "over matched seeds; the best λ by its arm's mean"})
+                else:
+                    gap = p["fraction_of_dataset_mean"]["mean"]
+                    rows.append({**row, "measured": f"{percent(gap)} against λ = {best:g} "
+                                                    f"(of {', '.join(f'{x:g}' for x in sorted(fixed))}), n = {p['n']} seeds",
+                                 "verdict": "met" if gap >= -NEAR_BEST else "not met",
+                                 "detail": "over matched seeds; the best λ by its arm's mean"})
     return rows
 
 
