@@ -7,7 +7,8 @@
 Reads every finished run under ``--out-dir`` (``--runs``: only these arms, ``--datasets``: only these
 datasets) and writes to ``--results``: ``table.md`` (evaluation return at update ``--at``, default
 each run's last, mean ± s.e. over seeds, beside each dataset's mean return), ``paired.md`` (paired
-differences over matched seeds with 95 % t intervals), ``realism.md`` (each synthetic arm's pool
+differences over matched seeds with 95 % t intervals), ``failure_split.md`` (each paired difference
+split into the share of failed episodes and the mean of the episodes that ran), ``realism.md`` (each synthetic arm's pool
 realism, λ and generation cost), ``critic.md`` (the critic's on-policy value error at the final
 evaluation's first states), ``lambda_rules.md`` (the λ that other rules would have chosen in the adaptive
 rounds, replayed on their recorded probes, beside the fixed-λ arms' returns), ``paper.md`` (the paper's Table 1 beside ours, with the directions), ``targets.md`` (the comparison's
@@ -34,9 +35,9 @@ from torchrl_coda.checkpoint import atomic_write_json
 from torchrl_coda.cli import ArgumentParser, user_errors
 from torchrl_coda.train.mamujoco.summary import arm_of, collect_runs, summarise
 from torchrl_coda.train.mamujoco.summary_plots import plot_bars, plot_critic, plot_curves, plot_lambda_response
-from torchrl_coda.train.mamujoco.summary_tables import (critic_table, lambda_rules_table, markdown_table, paired_table,
-                                                         paper_table, realism_table, replace_marked, results_page,
-                                                         results_section)
+from torchrl_coda.train.mamujoco.summary_tables import (critic_table, failure_split_table, lambda_rules_table,
+                                                         markdown_table, paired_table, paper_table, realism_table,
+                                                         replace_marked, results_page, results_section)
 from torchrl_coda.train.mamujoco.targets import headline, targets, targets_table
 
 FIGURES = ("bars.png", "curves.png", "critic.png")
@@ -84,6 +85,7 @@ def main(argv=None) -> dict:
     table = markdown_table(summary, fractions=True)
     (out / "table.md").write_text(table + "\n")
     (out / "paired.md").write_text(paired_table(summary) + "\n")
+    (out / "failure_split.md").write_text(failure_split_table(summary) + "\n")
     (out / "realism.md").write_text(realism_table(summary) + "\n")
     (out / "lambda_rules.md").write_text(lambda_rules_table(summary) + "\n")
     (out / "critic.md").write_text(critic_table(summary) + "\n")

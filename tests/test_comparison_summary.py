@@ -329,3 +329,30 @@ def test_lambda_rules_table_sets_the_replay_beside_the_fixed_arms(tmp_path):
     assert "| max, tolerance 0.1 | 1: 4 | 1 |" in table  # 0.24 > 1.1 x 0.2: 3 refused
     assert "| fixed λ | 0.3 | 1 |" in table and "| return (seeds) | 80.0 ± 0.0 (2) | 70.5 ± 0.5 (2) |" in table
     assert lambda_rules_table({}) == "No adaptive rounds."
+
+
+def test_failure_split_separates_failed_episodes_from_the_episodes_that_ran():
+    from torchrl_coda.train.mamujoco.summary import failure_split, paired_differences
+    from torchrl_coda.train.mamujoco.summary_tables import failure_split_table
+
+    # dataset mean 1000: an episode below 100 fails. Arm a fails 1 of 4 episodes on every seed, b 2 of 4
+    # on seed 0 and 3 of 4 on seed 1; the episodes that ran return 900 (a) and 800 or 1000 (b).
+    a = {"seeds": [0, 1, 2], "final_returns": [0.0] * 3,
+         "episode_returns": [[900, 900, 900, -50], [900, 900, 900, 20], [900, 900, 900, 99]]}
+    b = {"seeds": [0, 1], "final_returns": [0.0] * 2,
+         "episode_returns": [[800, 800, -10, -10], [1000, 0, 0, 0]]}
+    split = failure_split(a, b, 1000.0)
+    f, r = split["failed_share"], split["running_mean"]
+    assert f["seeds"] == [0, 1] and f["differences"] == pytest.approx([0.25 - 0.5, 0.25 - 0.75])
+    assert r["differences"] == pytest.approx([100.0, -100.0]) and r["mean"] == pytest.approx(0.0)
+    # a seed where one arm ran no episode has no running mean: only the failed share counts it
+    b["episode_returns"][1] = [0, 0, 0, 0]
+    split = failure_split(a, b, 1000.0)
+    assert split["failed_share"]["n"] == 2 and split["running_mean"]["seeds"] == [0]
+    assert failure_split(a, b, None) == {}  # no dataset mean: no threshold
+    methods = {"maddpg_bc-coda-0.6": {**a, "label": "x"}, "maddpg_bc-diffusion": {**b, "label": "y"}}
+    summary = {"2halfcheetah/Replay": {"dataset_mean_return": 1000.0,
+                                       "paired": paired_differences(methods, 1000.0), "methods": methods}}
+    # failed share −50 points (differences −25, −75: s.e. 25, t₁ = 12.706); one running seed: no interval
+    assert ("| 2halfcheetah/Replay | + CODA (λ = 0.6) − + unconditional diffusion | 2 | -50.0 [-367.7, +267.7] | 1 "
+            "| +100.0 | +10.0 |") in failure_split_table(summary)

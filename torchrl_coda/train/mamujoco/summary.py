@@ -28,7 +28,7 @@ from torchrl_coda.train.mamujoco.lambda_rules import rule_replay
 from torchrl_coda.train.mamujoco.paired import paired_difference, seeds_to_finals
 
 __all__ = ["collect_runs", "mean_se", "dataset_mean_return", "discounted_return_to_go", "dataset_q_reference", "summarise",
-           "paired_differences", "arm_of", "arm_label", "arms_present", "datasets_of", "group_of", "scenario_of",
+           "paired_differences", "failure_split", "arm_of", "arm_label", "arms_present", "datasets_of", "group_of", "scenario_of",
            "binding_reason", "lambda_binding"]
 
 GAMMA = 0.99  # MADDPGBCConfig.gamma: the discount of the critic the Monte-Carlo reference is compared with
@@ -290,8 +290,36 @@ def paired_differences(methods: dict, dataset_mean: float | None = None, pairs=P
                               seeds_to_finals(methods[b]["seeds"], methods[b]["final_returns"]))
         frac = {k: d[k] / dataset_mean if dataset_mean else None for k in ("mean", "ci_low", "ci_high")}
         out.append({"a": a, "b": b, "label": f"{arm_label(a)} − {arm_label(b)}", **d,
-                    "fraction_of_dataset_mean": frac})
+                    "fraction_of_dataset_mean": frac, **failure_split(methods[a], methods[b], dataset_mean)})
     return out
+
+
+def _failed_and_running(episodes: Sequence[float], threshold: float) -> tuple[float, float | None]:
+    """One seed's final episodes: the share that failed (below ``threshold``) and the mean of the rest."""
+    running = [x for x in episodes if x >= threshold]
+    return 1 - len(running) / len(episodes), (sum(running) / len(running) if running else None)
+
+
+def failure_split(arm_a: dict, arm_b: dict, dataset_mean: float | None) -> dict:
+    """Split a paired difference ``a − b`` into its two parts, each over matched seeds with its t interval.
+
+    A seed's mean return is ``(1 − f) · r`` plus the failed episodes' small returns, where ``f`` is the
+    share of its final episodes that failed (below :data:`FAILED_FRACTION` of the dataset mean) and ``r``
+    the mean of those that ran. ``"failed_share"`` is the paired difference of ``f``; ``"running_mean"``
+    that of ``r`` (over the seeds where both arms ran at least one episode). Empty without the dataset's
+    mean or the per-episode returns."""
+    if not dataset_mean:
+        return {}
+    threshold = FAILED_FRACTION * dataset_mean
+    failed, running = [], []  # per arm: seed → failed share, seed → mean of the episodes that ran
+    for arm in (arm_a, arm_b):
+        split = {s: _failed_and_running(e, threshold)
+                 for s, e in zip(arm["seeds"], arm.get("episode_returns", [])) if e}
+        if not split:
+            return {}
+        failed.append({s: f for s, (f, _) in split.items()})
+        running.append({s: r for s, (_, r) in split.items() if r is not None})
+    return {"failed_share": paired_difference(*failed), "running_mean": paired_difference(*running)}
 
 
 def pair_of(entry: dict, a: str, b: str) -> dict | None:

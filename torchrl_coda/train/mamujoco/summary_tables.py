@@ -2,7 +2,7 @@
 
 :func:`markdown_table` gives the returns, :func:`realism_table` each arm's synthetic-pool realism and
 generation cost beside its return, :func:`paired_table` the paired differences with their 95 % t
-intervals, and :func:`results_page` all three as one page, with the commands that made it.
+intervals, :func:`failure_split_table` each split into failed episodes and the episodes that ran, and :func:`results_page` all three as one page, with the commands that made it.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from torchrl_coda.train.mamujoco.summary import ARM_ORDER, PAIRS, arm_label, arm
 from torchrl_coda.train.mamujoco.targets import percent as _pct
 from torchrl_coda.train.mamujoco.targets import fixed_lambdas, targets, targets_table
 
-__all__ = ["markdown_table", "realism_table", "paired_table", "critic_table", "paper_table", "results_page",
+__all__ = ["markdown_table", "realism_table", "paired_table", "failure_split_table", "critic_table", "paper_table", "results_page",
            "results_section", "marker", "replace_marked"]
 
 
@@ -151,6 +151,33 @@ def paired_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def _ci(d: dict, scale: float = 1.0, fmt: str = "{:+.1f}") -> str:
+    if d["n"] == 0:
+        return "–"
+    mean = fmt.format(d["mean"] * scale)
+    if math.isnan(d["ci_low"]):
+        return mean
+    return f"{mean} [{fmt.format(d['ci_low'] * scale)}, {fmt.format(d['ci_high'] * scale)}]"
+
+
+def failure_split_table(summary: dict) -> str:
+    """One row per (dataset, pair): the paired difference split into its two parts
+    (:func:`~torchrl_coda.train.mamujoco.summary.failure_split`): the share of final episodes that failed,
+    in percentage points, and the mean return of the episodes that ran, each with its 95 % t interval."""
+    head = ["dataset", "difference", "n", "failed episodes, points [95 % CI]", "n running",
+            "episodes that ran, mean [95 % CI]", "the same, % of dataset"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for ds in datasets_of(summary):
+        ref = summary[ds].get("dataset_mean_return")
+        for p in summary[ds].get("paired", []):
+            if "failed_share" not in p:
+                continue
+            f, r = p["failed_share"], p["running_mean"]
+            lines.append("| " + " | ".join([ds, p["label"], str(f["n"]), _ci(f, 100.0), str(r["n"]),
+                                            _ci(r), _ci(r, 100.0 / ref) if ref else "–"]) + " |")
+    return "\n".join(lines)
+
+
 def critic_table(summary: dict, order: Sequence[str] = ARM_ORDER) -> str:
     """One row per (dataset, arm with a critic): the critic's on-policy value at the final evaluation's
     first states, ``min_k Q_k(s_0, π(s_0))``, against the discounted return of the same episodes, and the
@@ -204,6 +231,11 @@ def paper_table(summary: dict) -> str:
     return "\n".join(lines)
 
 
+FAILURE_SPLIT_TEXT = ("Each paired difference split in two, over the same matched seeds: the share of each seed's final "
+                      "episodes that failed (below 10 % of the dataset mean), a − b in percentage points, and the mean "
+                      "return of the episodes that ran (over the seeds where both arms ran at least one).")
+
+
 def results_page(summary: dict, command: str, figures: Sequence[str] = (), title: str = "MaMuJoCo comparison") -> str:
     """The whole results page: how it was made, the three tables, the figures, the commits and the time.
 
@@ -235,6 +267,8 @@ def results_page(summary: dict, command: str, figures: Sequence[str] = (), title
              "Each seed's difference of final returns between two arms (same seed: same initialisation and "
              "real batches); 95 % interval of Student's t with n − 1 degrees of freedom.", "",
              paired_table(summary), "",
+             "### Failed episodes and the episodes that ran", "",
+             FAILURE_SPLIT_TEXT, "", failure_split_table(summary), "",
              "## Synthetic pools: realism and on-policy likelihood", "",
              "Mean over every refresh of every seed. State and reward error: one-step MuJoCo re-simulation of "
              "the pool's windows, in units of the data's per-dimension std and of the reward std "
@@ -274,6 +308,8 @@ def results_section(summary: dict, command: str, figures: Sequence[str] = ()) ->
              "", paper_table(summary), "", "The targets:", "", targets_table(targets(summary)), "",
              "The paired differences over matched seeds (95 % t intervals, n − 1 degrees of freedom):", "",
              paired_table(summary) if _has_pairs(summary) else "None yet: no vault has two arms of a pair.", ""]
+    if _has_pairs(summary):
+        lines += [FAILURE_SPLIT_TEXT, "", failure_split_table(summary), ""]
     lines += [f"![{Path(f).stem}]({f})" for f in figures]
     return "\n".join(lines).rstrip() + "\n"
 
