@@ -303,9 +303,9 @@ def _failed_and_running(episodes: Sequence[float], threshold: float) -> tuple[fl
 def failure_split(arm_a: dict, arm_b: dict, dataset_mean: float | None) -> dict:
     """Split a paired difference ``a − b`` into its two parts, each over matched seeds with its t interval.
 
-    A seed's mean return is ``(1 − f) · r`` plus the failed episodes' small returns, where ``f`` is the
-    share of its final episodes that failed (below :data:`FAILED_FRACTION` of the dataset mean) and ``r``
-    the mean of those that ran. ``"failed_share"`` is the paired difference of ``f``; ``"running_mean"``
+    A seed's mean return is ``(1 − f) · r + f · r_failed``, where ``f`` is the share of its final episodes
+    that failed (below :data:`FAILED_FRACTION` of the dataset mean), ``r`` the mean of those that ran and
+    ``r_failed`` (near 0) the mean of those that failed. ``"failed_share"`` is the paired difference of ``f``; ``"running_mean"``
     that of ``r`` (over the seeds where both arms ran at least one episode). Empty without the dataset's
     mean or the per-episode returns."""
     if not dataset_mean:

@@ -2,7 +2,8 @@
 
 :func:`markdown_table` gives the returns, :func:`realism_table` each arm's synthetic-pool realism and
 generation cost beside its return, :func:`paired_table` the paired differences with their 95 % t
-intervals, :func:`failure_split_table` each split into failed episodes and the episodes that ran, and :func:`results_page` all three as one page, with the commands that made it.
+intervals, :func:`failure_split_table` each split into failed episodes and the episodes that ran, and
+:func:`results_page` the tables as one page, with the commands that made it.
 """
 
 from __future__ import annotations
