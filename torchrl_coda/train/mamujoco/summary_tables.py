@@ -14,7 +14,7 @@ from pathlib import Path
 
 from torchrl_coda.train.mamujoco.config import is_adaptive
 from torchrl_coda.train.mamujoco.paper import PAPER_ARMS, PAPER_TABLE, direction, paper_difference
-from torchrl_coda.train.mamujoco.summary import ARM_ORDER, PAIRS, arm_label, arms_present, datasets_of, pair_of
+from torchrl_coda.train.mamujoco.summary import ARM_ORDER, FAILED_FRACTION, PAIRS, arm_label, arms_present, datasets_of, pair_of
 from torchrl_coda.train.mamujoco.targets import percent as _pct
 from torchrl_coda.train.mamujoco.targets import fixed_lambdas, targets, targets_table
 
@@ -233,8 +233,8 @@ def paper_table(summary: dict) -> str:
 
 
 FAILURE_SPLIT_TEXT = ("Each paired difference split in two, over the same matched seeds: the share of each seed's final "
-                      "episodes that failed (below 10 % of the dataset mean), a − b in percentage points, and the mean "
-                      "return of the episodes that ran (over the seeds where both arms ran at least one).")
+                      f"episodes that failed (below {100 * FAILED_FRACTION:g} % of the dataset mean), a − b in percentage "
+                      "points, and the mean return of the episodes that ran (over the seeds where both arms ran at least one).")
 
 
 def results_page(summary: dict, command: str, figures: Sequence[str] = (), title: str = "MaMuJoCo comparison") -> str:
