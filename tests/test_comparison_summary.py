@@ -98,7 +98,7 @@ def test_lambda_arms_are_summarised_apart_with_paired_differences(runs):
 
 def test_paper_table_directions_and_lambda_response(runs, tmp_path):
     from torchrl_coda.train.mamujoco.paper import direction
-    from torchrl_coda.train.mamujoco.summary_plots import lambda_response, plot_lambda_response
+    from torchrl_coda.train.mamujoco.summary_plots import error_axis_limits, lambda_response, plot_lambda_response
     from torchrl_coda.train.mamujoco.summary_tables import paper_table
 
     (runs / "no.vlt").mkdir()
@@ -116,6 +116,8 @@ def test_paper_table_directions_and_lambda_response(runs, tmp_path):
     assert [(p["lambda"], p["mean"], p["pool_logp"]) for p in pts] == [(0.0, 95.0, -3.0), (0.6, 90.0, -2.0)]
     assert plot_lambda_response(summary, tmp_path / "lambda.png") == ["2halfcheetah/Replay"]
     assert (tmp_path / "lambda.png").stat().st_size > 10_000
+    # the pools' state-error axis starts at 0: 0.1847 → 0.1850 std reads as flat, not as the full axis
+    assert error_axis_limits([0.1847, 0.1850]) == (0.0, pytest.approx(0.21275))
 
 
 def test_why_the_adaptive_lambda_chose_what_it_chose():

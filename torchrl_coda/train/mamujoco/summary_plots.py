@@ -124,6 +124,13 @@ def _lambda_ticks(ax, xs) -> None:
     ax.xaxis.set_minor_locator(NullLocator())
 
 
+def error_axis_limits(errors) -> tuple[float, float]:
+    """The state-error axis runs from 0, so an error that barely moves with λ reads as flat (with its own
+    autoscaled range, two pools of 0.1847 and 0.1850 std would span the whole axis, on top of the
+    log-likelihood line)."""
+    return 0.0, 1.15 * max(errors)
+
+
 def plot_lambda_response(summary: dict, path: str | Path, groups=None) -> list[str]:
     """Per group with two or more λ (unconditional = 0): final return against λ (left), and the pools'
     on-policy log-likelihood with their one-step state error on a second axis (right); each adaptive arm's
@@ -159,6 +166,7 @@ def plot_lambda_response(summary: dict, path: str | Path, groups=None) -> list[s
         twin = ax2.twinx()
         if se_:
             twin.plot(*zip(*se_), marker="s", color="tab:red", label="pool state error (std)")
+            twin.set_ylim(*error_axis_limits([v for _, v in se_]))
         twin.set_ylabel("one-step state error (data std)")
         handles = ax2.get_legend_handles_labels()[0] + twin.get_legend_handles_labels()[0]
         if handles:
