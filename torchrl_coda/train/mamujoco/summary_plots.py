@@ -170,7 +170,7 @@ def plot_lambda_response(summary: dict, path: str | Path, groups=None) -> list[s
         twin.set_ylabel("one-step state error (data std)")
         handles = ax2.get_legend_handles_labels()[0] + twin.get_legend_handles_labels()[0]
         if handles:
-            ax2.legend(handles, [h.get_label() for h in handles], fontsize=7)
+            ax2.legend(handles, [h.get_label() for h in handles], fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
